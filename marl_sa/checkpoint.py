@@ -8,14 +8,17 @@ moves) a pair whose hash does not match, which it reports instead of loading.
 
 Two formats: a policy (`save_policy` / `load_policy`: what the plugin and the evaluation load) and a
 training state (`save_training_state` / `load_training_state`: weights, optimiser, RNG states and the
-trainer's counters, for resuming).
+trainer's counters, for resuming). A training state's policy can be written out on its own while (or
+after) the run goes on: ``python -m marl_sa.checkpoint export runs/x/checkpoint_last runs/x/policy-u150``.
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -148,6 +151,17 @@ def load_training_state(
     for gen_name, gen in (generators or {}).items():
         gen.set_state(tensors[f"rng.generator.{gen_name}"])
     return cfg, header.get("extra") or {}
+
+
+def export_policy(state_path: str | os.PathLike, out_path: str | os.PathLike) -> tuple[Path, Path]:
+    """Write the weights of a training state as a policy checkpoint (what evaluation and the plugin load),
+    with the state's extra data (update counter, run arguments) and ``exported_from``. Raises CheckpointError."""
+    tensors, header, cfg = _read_pair(state_path, STATE_FORMAT)
+    weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    _check_fit(cfg, {k: tuple(v.shape) for k, v in weights.items()}, f"the weights in {_name(state_path)}")
+    extra = dict(header.get("extra") or {}, exported_from=str(checkpoint_paths(state_path)[0]))
+    data = save_tensors(weights, metadata={"format": POLICY_FORMAT})
+    return _write_pair(out_path, data, _header(POLICY_FORMAT, cfg, extra, data))
 
 
 def _split_optimizer(state_dict: dict) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -318,3 +332,23 @@ def _check_fit(cfg: PolicyConfig, shapes: dict[str, tuple[int, ...]], what: str)
             f"ffn={cfg.ffn}, heads={cfg.heads}); {'; '.join(parts)}. They belong to another architecture: "
             "load them with the config they were saved with."
         )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m marl_sa.checkpoint", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    exp = sub.add_parser("export", help="write a training state's weights as a policy checkpoint")
+    exp.add_argument("state", help="training state, e.g. runs/transformer-1-s0/checkpoint_last")
+    exp.add_argument("out", help="policy checkpoint to write, e.g. runs/transformer-1-s0/policy-u150")
+    args = parser.parse_args(argv)
+    try:
+        weights, _ = export_policy(args.state, args.out)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(weights)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -9,8 +9,10 @@ import torch
 from marl_sa.checkpoint import (
     CheckpointError,
     checkpoint_paths,
+    export_policy,
     load_policy,
     load_training_state,
+    main,
     save_policy,
     save_training_state,
 )
@@ -240,3 +242,30 @@ def test_training_state_errors(tmp_path):
         load_training_state(tmp_path / "s", model, torch.optim.SGD(model.parameters(), lr=0.1))
     with pytest.raises(CheckpointError, match="generators"):
         load_training_state(tmp_path / "s", model, optimizer, generators={"minibatch": torch.Generator()})
+
+
+def test_export_gives_the_training_states_policy(tmp_path):
+    cfg = PolicyConfig(**SMALL)
+    model = make_policy(cfg)
+    optimizer = make_optimizer(model, PPOConfig())
+    generator = torch.Generator().manual_seed(1)
+    train_a_little(model, optimizer, generator)
+    save_training_state(tmp_path / "state", model, optimizer, cfg, {"update": 7}, {"minibatch": generator})
+    assert main(["export", str(tmp_path / "state"), str(tmp_path / "policy-u7")]) == 0
+    loaded, loaded_cfg, extra = load_policy(tmp_path / "policy-u7")
+    assert loaded_cfg == cfg
+    assert extra["update"] == 7 and extra["exported_from"].endswith("state.safetensors")
+    model.eval()
+    with torch.no_grad():
+        for a, b in zip(model(*inputs()), loaded(*inputs()), strict=True):
+            assert torch.equal(a, b)
+
+
+def test_export_of_a_policy_or_nothing_says_what_is_wrong(tmp_path, capsys):
+    cfg = PolicyConfig(**SMALL)
+    save_policy(tmp_path / "policy", make_policy(cfg), cfg)
+    with pytest.raises(CheckpointError, match="is a policy"):
+        export_policy(tmp_path / "policy", tmp_path / "out")
+    assert main(["export", str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
+    assert "no training state" in capsys.readouterr().err
+    assert not (tmp_path / "out.json").exists()
