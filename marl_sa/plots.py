@@ -376,16 +376,21 @@ _SEED_SUFFIX = re.compile(r"-s\d+$")
 
 
 def configuration(run_dir: Path) -> tuple[str, str]:
-    """(key, label) of a run: its config.json policy and layers, else the folder name minus -s<seed>."""
+    """(key, label) of a run: its config.json policy, layers and training backend, else the folder name minus
+    -s<seed>. Runs of one key are seeds of one configuration; runs trained on different backends are not."""
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():
         try:
             cfg = json.loads(cfg_path.read_text())
             policy = str(cfg["policy"])
             if policy == "attention":  # the baseline has no encoder layers to tell runs apart
-                return "attention", "pure attention"
-            layers = int(cfg.get("layers", cfg.get("policy_config", {}).get("layers", 1)))
-            return f"{policy}-{layers}", f"{layers}-layer {policy}"
+                key, label = "attention", "pure attention"
+            else:
+                layers = int(cfg.get("layers", cfg.get("policy_config", {}).get("layers", 1)))
+                key, label = f"{policy}-{layers}", f"{layers}-layer {policy}"
+            if "backend" in cfg:
+                key, label = f"{key}@{cfg['backend']}", f"{label}, {cfg['backend']} backend"
+            return key, label
         except (ValueError, KeyError, TypeError):
             pass
     name = _SEED_SUFFIX.sub("", run_dir.resolve().name)

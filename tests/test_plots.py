@@ -122,6 +122,10 @@ def test_ema_and_configurations(tmp_path):
     assert plots.configuration(a) == ("transformer-2", "2-layer transformer")
     assert plots.configuration(b) == ("attention", "attention")
     assert plots.configuration(c) == ("attention", "pure attention")
+    # Runs trained on different backends are different configurations, not seeds of one.
+    cfg = json.loads((a / "config.json").read_text())
+    (a / "config.json").write_text(json.dumps(dict(cfg, backend="fast")))
+    assert plots.configuration(a) == ("transformer-2@fast", "2-layer transformer, fast backend")
 
 
 def test_training_curves_png(tmp_path):
