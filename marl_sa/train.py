@@ -6,6 +6,9 @@ not bootstrapped, aircraft still flying at the end of the rollout are), then ``e
 clipped PPO over shuffled minibatches. Writes ``config.json``, ``metrics.csv`` (one row per update),
 TensorBoard events, ``checkpoint_last.*`` (every update, atomically: weights, optimiser, RNG) and
 ``policy.safetensors`` + ``policy.json`` at the end. ``--resume`` continues from ``checkpoint_last``.
+Ctrl-C or SIGTERM stops the run: the update in progress is dropped, and the policy of the last completed
+update is written as ``policy.*`` (the same weights as ``checkpoint_last``), so a run stopped early is
+evaluated like a finished one and can still be resumed.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import argparse
 import csv
 import json
 import math
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -265,6 +269,8 @@ def train(args: Args) -> Path:
     writer = SummaryWriter(str(out / "tb"))
     # New traffic after a resume: the episodes in flight when the run stopped are not recoverable.
     vec = make_vector_env(args, seed=args.seed * 100_003 + start)
+    done = start
+    previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         batch = vec.reset()
         bar = tqdm(range(start, args.updates), initial=start, total=args.updates, unit="update",
@@ -301,11 +307,25 @@ def train(args: Args) -> Path:
             writer.flush()
             bar.set_postfix(ret=f"{row['lambda_return']:.1f}", ent=f"{row['entropy']:.2f}",
                             nmac=row["nmacs"], sps=f"{row['env_steps_per_s']:.0f}")
+            done = update + 1
+    except KeyboardInterrupt:
+        if done == 0:
+            raise
+        print(f"\nstopped during update {done + 1}: it is dropped; {out}/policy.* holds update {done} "
+              f"(resume with --resume)", file=sys.stderr)
     finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
         vec.close()
         writer.close()
-    checkpoint.save_policy(out / "policy", model, pcfg, {"updates": args.updates, "args": args.to_dict()})
+    if done < args.updates:  # stopped early: the weights in memory may be half an update on
+        checkpoint.export_policy(ckpt, out / "policy")
+    else:
+        checkpoint.save_policy(out / "policy", model, pcfg, {"update": done, "args": args.to_dict()})
     return out
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv=None) -> int:

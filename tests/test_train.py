@@ -77,6 +77,38 @@ def test_resume_after_sigkill_loses_at_most_the_update_in_progress(tmp_path):
     assert (out / "policy.safetensors").is_file()
 
 
+def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp_path):
+    from marl_sa.checkpoint import load_policy
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "marl_sa.train", "--backend", "fast", "--envs", "1", "--horizon", "24",
+           "--updates", "100000", "--out", str(out), "--threads", "1", "--seed", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((out / "metrics.csv").exists() and len(_rows(out / "metrics.csv")) >= 2):
+            assert time.monotonic() < deadline, "the run wrote no second update in 120 s"
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr[-3000:]
+    assert "stopped during update" in stderr
+    done = len(_rows(out / "metrics.csv"))
+    _, _, extra = load_policy(out / "policy")
+    state = json.loads((out / "checkpoint_last.json").read_text())["extra"]
+    assert extra["update"] == state["update"] == done
+    from safetensors.torch import load_file
+
+    weights = load_file(out / "checkpoint_last.safetensors")
+    policy = load_file(out / "policy.safetensors")
+    assert policy.keys() == {k[len("model."):] for k in weights if k.startswith("model.")}
+    for k, v in policy.items():
+        assert torch.equal(v, weights["model." + k]), k
+
+
 def test_resume_without_checkpoint_says_what_to_do(tmp_path):
     res = _train(tmp_path / "empty", "--updates", "1", "--resume", timeout=60)
     assert res.returncode != 0
