@@ -169,8 +169,9 @@ class EncoderLayer(nn.Module):
     `[B, S]` grid (`scaled_dot_product_attention`, padded keys masked). `pos[m]` is packed token m's flat
     index `b * S + s` in that grid; the first B packed rows are the `[CLS]` tokens (s = 0).
 
-    With `cls_only` only the `[CLS]` queries are computed and only the `[CLS]` rows go through the rest
-    of the layer: in the last layer that is the same `[CLS]` output for a fraction of the work.
+    With `cls_only` only the `[CLS]` queries are computed, over the packed keys without any grid (see
+    `_cls_attention`), and only the `[CLS]` rows go through the rest of the layer: in the last layer that
+    is the same `[CLS]` output for a fraction of the work.
     """
 
     def __init__(self, d_model: int, heads: int, ffn: int) -> None:
@@ -202,22 +203,40 @@ class EncoderLayer(nn.Module):
         d = x.shape[1]
         h, dh = self.heads, d // self.heads
         if cls_only:
-            w, b = self.attn_in.weight, self.attn_in.bias
-            kv = _unpack(F.linear(x, w[d:], b[d:]), pos, grid).view(batch, seq, 2, h, dh)
-            k, v = kv.unbind(2)  # [B, S, h, dh] each
+            a = self._cls_attention(x, pos // seq, batch)
             x = x[:batch]
-            q = F.linear(x, w[:d], b[:d]).view(batch, 1, h, dh)
         else:
             qkv = _unpack(self.attn_in(x), pos, grid).view(batch, seq, 3, h, dh)
             q, k, v = qkv.unbind(2)
-        a = F.scaled_dot_product_attention(
-            q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=key_mask
-        )  # [B, h, n_queries, dh]
-        a = a.transpose(1, 2).reshape(-1, d)  # [B * n_queries, d]
-        if not cls_only:
-            a = a.index_select(0, pos)  # back to packed [M, d]; padded query rows are dropped
+            a = F.scaled_dot_product_attention(
+                q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=key_mask
+            )  # [B, h, S, dh]
+            a = a.transpose(1, 2).reshape(-1, d).index_select(0, pos)  # packed [M, d]; padded queries dropped
         x = self.norm1(x + self.attn_out(a))
         return self.norm2(x + self.ff_out(F.gelu(self.ff_in(x))))
+
+    def _cls_attention(self, x: torch.Tensor, seg: torch.Tensor, batch: int) -> torch.Tensor:
+        """Multi-head attention of each `[CLS]` query over its own sequence's packed tokens, [B, d].
+
+        One query per sequence: a softmax per sequence over the packed keys (seg[m] = sequence of token m)
+        needs no padded [B, S] grid, which for one query costs more in zero fills and copies than the
+        arithmetic; measured here about 1.6x faster than `scaled_dot_product_attention` on the grid for a
+        whole PPO minibatch step (experiments/bench_update.py). Every sequence holds its `[CLS]` key, so
+        no softmax is empty.
+        """
+        d = x.shape[1]
+        h, dh = self.heads, d // self.heads
+        w, b = self.attn_in.weight, self.attn_in.bias
+        kv = F.linear(x, w[d:], b[d:])  # [M, 2d]
+        k, v = kv[:, :d], kv[:, d:]
+        q = F.linear(x[:batch], w[:d], b[:d]) * (1.0 / math.sqrt(dh))  # [B, d]
+        scores = (q.index_select(0, seg) * k).view(-1, h, dh).sum(-1)  # [M, h]
+        # Shift by each sequence's largest score (a constant for the softmax, so outside autograd).
+        top = scores.new_full((batch, h), -math.inf).scatter_reduce(
+            0, seg[:, None].expand(-1, h), scores.detach(), "amax")
+        e = (scores - top.index_select(0, seg)).exp()
+        weights = e / e.new_zeros(batch, h).index_add(0, seg, e).index_select(0, seg)
+        return x.new_zeros(batch, h, dh).index_add(0, seg, weights[:, :, None] * v.view(-1, h, dh)).view(batch, d)
 
 
 def _unpack(packed: torch.Tensor, pos: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -262,8 +281,8 @@ class TransformerPolicy(ActorCritic):
         x = torch.cat([cls, tokens], dim=0)  # packed [M = B + N, d], [CLS] rows first
         # Grid position b * S + s of each packed token: [CLS] at s = 0, intruder slot j at s = 1 + j.
         pos = torch.cat([torch.arange(batch, device=device) * seq, real + real // max(n_slots, 1) + 1])
-        if real.numel() == batch * n_slots:
-            key_mask = None  # nothing padded (K = 0 included): the unmasked kernel
+        if real.numel() == batch * n_slots or len(self.encoder) == 1:
+            key_mask = None  # nothing padded (K = 0 included), or only the grid-free [CLS] layer
         else:
             # [CLS] is always a valid key, so no attention row is ever fully masked (pytorch#41508).
             cls_key = torch.ones(batch, 1, dtype=torch.bool, device=device)

@@ -142,6 +142,17 @@ def test_transformer_matches_pytorch_encoder(layers):
         ref_logits, ref_value = reference_transformer(model, ownship, intruders, mask)
     torch.testing.assert_close(logits, ref_logits, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(value, ref_value, atol=1e-5, rtol=1e-4)
+    # The backward too: gradients reaching the embeddings pass through every attention of the encoder.
+    weights = torch.randn(logits.shape[1] + 1, generator=torch.Generator().manual_seed(1))
+    embeddings = [model.base_token, model.cls_proj.weight, model.intruder_proj.weight, model.intruder_norm.bias]
+
+    def grads(logits, value):
+        loss = (logits * weights[:-1]).sum() + (value * weights[-1]).sum()
+        return torch.autograd.grad(loss, embeddings)
+
+    for mine, ref in zip(grads(*model(ownship, intruders, mask)),
+                         grads(*reference_transformer(model, ownship, intruders, mask)), strict=True):
+        torch.testing.assert_close(mine, ref, atol=1e-5, rtol=1e-4)
 
 
 def test_paper_sizes_and_base_token():
