@@ -3,6 +3,8 @@
 Everything is SI: positions in m as (east, north), velocities in m/s, speeds (CAS) in m/s, headings in
 BlueSky's compass degrees (0 = north, clockwise). Scaling for the network is the policy's job, not ours.
 
+Ownship columns: [cas, cas - desired], the deviation signed (the paper's network takes its absolute value).
+
 Intruder columns, for ownship i and intruder j (the constants below name them):
     [d - r_nmac, d - r_pz, sin(theta), cos(theta), los, v_radial, v_tangential]
 with d the horizontal distance, theta the bearing of j relative to i's heading (dead ahead cos = 1, on
@@ -38,7 +40,7 @@ COL_V_TANGENTIAL_MPS = 6
 class IntruderBatch(NamedTuple):
     """Padded features of the intruders near each ownship (see `observe_within`)."""
 
-    ownship: np.ndarray  # (N, 2) float32: [cas, |cas - desired|] in m/s
+    ownship: np.ndarray  # (N, 2) float32: [cas, cas - desired] in m/s
     intruders: np.ndarray  # (N, K, 7) float32: the intruder columns, zeros where padded
     mask: np.ndarray  # (N, K) bool: True where a real intruder sits
     index: np.ndarray  # (N, K) int64: the intruder's row j in the inputs, -1 where padded
@@ -64,9 +66,13 @@ def _validated(pos_m, vel_mps, heading_deg, cas_mps, desired_cas_mps):
 
 
 def _ownship_features(cas: np.ndarray, desired: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    # The deviation keeps its sign: the paper's network sees only |cas - desired| (the policy folds it,
+    # `PolicyConfig.signed_speed_deviation`), but with the absolute value alone a policy at 95 kt 15 kt off
+    # cannot tell a desired 80 kt from 110 kt, so the observation carries the information and the
+    # network's config decides what it uses.
     own = np.empty((cas.shape[0], N_OWNSHIP_FEATURES), dtype=dtype)
     own[:, 0] = cas
-    own[:, 1] = np.abs(cas - desired)
+    np.subtract(cas, desired, out=own[:, 1])
     return own
 
 
@@ -155,7 +161,7 @@ def observe(
     pos_m (N, 2) m and vel_mps (N, 2) m/s as (east, north); heading_deg (N,) compass deg (0 = north,
     clockwise); cas_mps, desired_cas_mps (N,) m/s; r_pz_m, r_nmac_m in m.
 
-    Returns (ownship, intruders), float64: ownship (N, 2) = [cas, |cas - desired|] in m/s; intruders
+    Returns (ownship, intruders), float64: ownship (N, 2) = [cas, cas - desired] in m/s; intruders
     (N, N-1, 7), for ownship i the other aircraft j in ascending index order, with the module's columns
     [d - r_nmac (m), d - r_pz (m), sin(theta), cos(theta), los (0/1), v_radial (m/s), v_tangential (m/s)].
     Finite for every finite input (coordinates below 1e150 m), coincident (d = 0) and hovering aircraft

@@ -12,7 +12,8 @@ Two architectures behind one interface (`ActorCritic`):
   `[ownship encoding, context]` through dense layers to the same two heads.
 
 Inputs, for a batch of B agents padded to K intruders (K may be 0):
-    ownship    [B, 2]     float32  [cas_mps, |cas - desired|_mps]
+    ownship    [B, 2]     float32  [cas_mps, (cas - desired)_mps]; the paper's network sees |cas - desired|
+                                   (the default), `signed_speed_deviation` keeps the sign
     intruders  [B, K, 7]  float32  [d - r_nmac (m), d - r_pz (m), sin, cos, los, v_radial, v_tangential (m/s)]
     mask       [B, K]     bool     True = a real intruder, False = padding (its features are ignored)
 
@@ -51,6 +52,10 @@ class PolicyConfig:
     dist_scale_m: float = R_PZ_M  # distance features are divided by this (5 NM)
     speed_scale_mps: float = kt_to_mps(140.0)  # speed features are divided by this (140 kt)
     attn_hidden: int = 256  # "attention" only: width of the dense layers after the context vector
+    # False is the paper's ownship feature |cas - desired|. True keeps the sign, which the paper's feature
+    # hides: at 95 kt and 15 kt off, a desired 80 kt and a desired 110 kt look the same, so the policy cannot
+    # know which way to recover once a conflict has passed (experiments/probe_speed_recovery.py).
+    signed_speed_deviation: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -59,6 +64,8 @@ class PolicyConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"PolicyConfig.{name} must be a positive int, got {value!r}")
+        if not isinstance(self.signed_speed_deviation, bool):
+            raise ValueError(f"PolicyConfig.signed_speed_deviation must be a bool, got {self.signed_speed_deviation!r}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by heads ({self.heads})")
         for name in ("dist_scale_m", "speed_scale_mps"):
@@ -110,12 +117,18 @@ class ActorCritic(nn.Module):
             persistent=False,
         )
 
+    def scale_ownship(self, ownship: torch.Tensor) -> torch.Tensor:
+        """[cas, cas - desired] scaled, the deviation as the config says (the paper's: its absolute value)."""
+        if self.cfg.signed_speed_deviation:
+            return ownship * self.ownship_scale
+        return torch.cat([ownship[:, :1], ownship[:, 1:].abs()], dim=1) * self.ownship_scale
+
     def scale_inputs(
         self, ownship: torch.Tensor, intruders: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Scaled features; padded intruder slots are zeroed so their content (even NaN) cannot leak."""
         _check_inputs(ownship, intruders, mask)
-        own = ownship * self.ownship_scale
+        own = self.scale_ownship(ownship)
         intr = torch.where(mask.unsqueeze(-1), intruders * self.intruder_scale, 0.0)
         return own, intr
 
@@ -274,7 +287,7 @@ class TransformerPolicy(ActorCritic):
         real = mask.reshape(-1).nonzero().squeeze(1)  # [N] flat [B, K] index of each real intruder
         # Only real intruders are read: whatever the padding holds (even NaN) cannot reach the output.
         intr = intruders.reshape(-1, INTRUDER_DIM).index_select(0, real) * self.intruder_scale  # [N, 7]
-        own = ownship * self.ownship_scale
+        own = self.scale_ownship(ownship)
         base = self.base_token.expand(batch, -1)  # [B, d]
         cls = self.cls_norm(F.gelu(self.cls_proj(torch.cat([base, own], dim=-1))))  # [B, d]
         tokens = self.intruder_norm(self.intruder_proj(intr))  # [N, d]

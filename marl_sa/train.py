@@ -20,7 +20,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +57,8 @@ class Args:
     backend: str = "bluesky"  # bluesky (the real simulator, one worker process per env) or fast (NumPy)
     case: str = "training"  # the airspace trained on
     threads: int = 1  # torch threads: the env workers share the 2 cores; 2 threads spin and lose under load
+    signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
+    init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def to_dict(self) -> dict:
@@ -81,6 +83,12 @@ def parse_args(argv=None) -> Args:
                         "NumPy program validated against BlueSky (marl_sa.fastsim). Evaluation always uses BlueSky")
     p.add_argument("--case", default=Args.case, help="airspace to train on (training, a, b, c)")
     p.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
+    p.add_argument("--signed-speed-deviation", action="store_true",
+                   help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
+                        "which hides whether an aircraft is below or above its desired speed")
+    p.add_argument("--init-from", default=None, metavar="POLICY",
+                   help="initialise the weights from this policy (safetensors + JSON pair, same kind and "
+                        "layers; its ownship-feature setting may differ) with a fresh optimiser")
     ppo_defaults = PPOConfig()
     for f in fields(PPOConfig):
         value = getattr(ppo_defaults, f.name)
@@ -95,7 +103,10 @@ def parse_args(argv=None) -> Args:
     out = ns.out or f"runs/{ns.policy}-{ns.layers}-s{ns.seed}"
     args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
                 seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
-                threads=ns.threads, ppo=ppo)
+                threads=ns.threads, signed_speed_deviation=ns.signed_speed_deviation,
+                init_from=ns.init_from, ppo=ppo)
+    if args.init_from is not None and args.resume:
+        p.error("--init-from starts a run; --resume continues one: give one of them")
     for name in ("updates", "envs", "horizon", "layers", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be at least 1")
@@ -192,7 +203,7 @@ class Rollout:
             mean_reward=float(cat["rewards"].mean()) if n_total else math.nan,
             nmacs=int((cat["rewards"] <= NMAC_REWARD).sum()) // 2,
             los_s=los_rows / 2.0,  # each pair is seen by both aircraft
-            speed_adherence=float((ownship[:, 1] <= ADHERENCE_TOL_MPS).mean()) if n_total else math.nan,
+            speed_adherence=float((np.abs(ownship[:, 1]) <= ADHERENCE_TOL_MPS).mean()) if n_total else math.nan,
         )
         return batch, stats
 
@@ -239,8 +250,10 @@ def train(args: Args) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    pcfg = PolicyConfig(kind=args.policy, layers=args.layers)
+    pcfg = PolicyConfig(kind=args.policy, layers=args.layers, signed_speed_deviation=args.signed_speed_deviation)
     model = make_policy(pcfg)
+    if args.init_from is not None:
+        _init_weights(model, args.init_from)
     optimizer = make_optimizer(model, args.ppo)
     generator = torch.Generator().manual_seed(args.seed)
     start = 0
@@ -322,6 +335,18 @@ def train(args: Args) -> Path:
     else:
         checkpoint.save_policy(out / "policy", model, pcfg, {"update": done, "args": args.to_dict()})
     return out
+
+
+def _init_weights(model, path: str) -> None:
+    """Copy a saved policy's weights into `model`; everything but the ownship-feature setting must match."""
+    try:
+        source, cfg, _ = checkpoint.load_policy(path)
+    except checkpoint.CheckpointError as err:
+        raise SystemExit(f"--init-from: {err}") from err
+    if replace(cfg, signed_speed_deviation=model.cfg.signed_speed_deviation) != model.cfg:
+        raise SystemExit(f"--init-from: {path} is a {cfg.to_dict()} policy; this run builds {model.cfg.to_dict()}: "
+                         "give --policy and --layers of the saved policy")
+    model.load_state_dict(source.state_dict())
 
 
 def _raise_interrupt(signum, frame):

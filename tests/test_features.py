@@ -89,7 +89,8 @@ def test_head_on_closing_both_sides():
     pos = np.array([[0.0, 0.0], [0.0, 10000.0]])
     vel = np.array([[0.0, 50.0], [0.0, -50.0]])
     own, intruders = observe(pos, vel, [0.0, 180.0], [50.0, 50.0], [60.0, 45.0])
-    np.testing.assert_allclose(own, [[50.0, 10.0], [50.0, 5.0]])
+    # The deviation keeps its sign: 10 m/s below the desired speed, 5 m/s above.
+    np.testing.assert_allclose(own, [[50.0, -10.0], [50.0, 5.0]])
     # Each sees the other dead ahead, closing at 100 m/s with no tangential motion.
     for i in range(2):
         np.testing.assert_allclose(intruders[i, 0], _row(10000.0, 0.0, 1.0, -100.0, 0.0), atol=1e-12)
@@ -141,7 +142,7 @@ def test_no_aircraft_and_one_aircraft():
     own, intruders = observe(np.zeros((0, 2)), np.zeros((0, 2)), [], [], [])
     assert own.shape == (0, 2) and intruders.shape == (0, 0, 7)
     own, intruders = observe([[1.0, 2.0]], [[3.0, 4.0]], [90.0], [20.0], [25.0])
-    np.testing.assert_array_equal(own, [[20.0, 5.0]])
+    np.testing.assert_array_equal(own, [[20.0, -5.0]])
     assert intruders.shape == (1, 0, 7)
     for n in (0, 1):
         batch = observe_within(np.zeros((n, 2)), np.zeros((n, 2)), [0.0] * n, [0.0] * n, [0.0] * n, 1e5)

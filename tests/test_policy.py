@@ -209,6 +209,23 @@ def test_policy_actions_numpy(kind):
     assert lone.shape == (1,)
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_speed_deviation_sign_is_seen_only_when_configured(kind):
+    ownship, intruders, mask = features([2, 0, 1], 2, seed=5)
+    flipped = ownship.clone()
+    flipped[:, 1] = -flipped[:, 1]  # the same |cas - desired|, the other side of the desired speed
+    torch.manual_seed(0)
+    paper = make_policy(PolicyConfig(kind=kind, **SMALL))
+    logits, value = paper(ownship, intruders, mask)
+    logits_f, value_f = paper(flipped, intruders, mask)
+    torch.testing.assert_close(logits_f, logits, rtol=0, atol=0)  # the paper's feature is |dv|
+    torch.testing.assert_close(value_f, value, rtol=0, atol=0)
+    signed = make_policy(PolicyConfig(kind=kind, signed_speed_deviation=True, **SMALL))
+    signed.load_state_dict(paper.state_dict())  # same weights: only the input folding differs
+    torch.testing.assert_close(signed(ownship.abs(), intruders, mask)[0], logits)
+    assert not torch.allclose(signed(-ownship.abs(), intruders, mask)[0], logits)
+
+
 def test_config_round_trip_and_validation():
     cfg = PolicyConfig(kind="attention", layers=2)
     assert PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg

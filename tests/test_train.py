@@ -109,6 +109,29 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
         assert torch.equal(v, weights["model." + k]), k
 
 
+def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
+    from marl_sa.checkpoint import load_policy, save_policy
+    from marl_sa.policy import PolicyConfig, make_policy
+
+    torch.manual_seed(4)
+    source = make_policy(PolicyConfig())
+    save_policy(tmp_path / "source", source, source.cfg)
+    out = tmp_path / "run"
+    # --lr 0: the PPO step moves nothing, so the run's policy must be the source's weights exactly.
+    res = _train(out, "--updates", "1", "--backend", "fast", "--signed-speed-deviation",
+                 "--init-from", str(tmp_path / "source"), "--lr", "0")
+    assert res.returncode == 0, res.stderr[-3000:]
+    model, cfg, _ = load_policy(out / "policy")
+    assert cfg.signed_speed_deviation and json.loads((out / "config.json").read_text())["init_from"]
+    for k, v in source.state_dict().items():
+        assert torch.equal(model.state_dict()[k], v), k
+    res = _train(tmp_path / "bad", "--updates", "1", "--backend", "fast", "--layers", "2",
+                 "--init-from", str(tmp_path / "source"), timeout=60)
+    assert res.returncode != 0 and "--init-from" in res.stderr and "--layers" in res.stderr
+    res = _train(tmp_path / "bad2", "--updates", "1", "--init-from", str(tmp_path / "nowhere"), timeout=60)
+    assert res.returncode != 0 and "--init-from" in res.stderr
+
+
 def test_resume_without_checkpoint_says_what_to_do(tmp_path):
     res = _train(tmp_path / "empty", "--updates", "1", "--resume", timeout=60)
     assert res.returncode != 0
