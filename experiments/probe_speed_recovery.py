@@ -28,7 +28,7 @@ def table(path: str) -> str:
     lines = [f"{path} (update {extra.get('update', extra.get('updates', '?'))}): greedy action and its "
              "probability, no intruders", "desired \\ CAS kt " + " ".join(f"{c:>8d}" for c in CAS_KT)]
     for des in DESIRED_KT:
-        own = torch.stack([cas, (cas - des * KT_TO_MPS).abs()], dim=1)
+        own = torch.stack([cas, cas - des * KT_TO_MPS], dim=1)  # the features' [cas, cas - desired]
         with torch.no_grad():
             logits, _ = model(own, torch.zeros(len(CAS_KT), 0, 7), torch.zeros(len(CAS_KT), 0, dtype=torch.bool))
         p = torch.softmax(logits, dim=-1)

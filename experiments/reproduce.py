@@ -3,7 +3,8 @@
     python experiments/reproduce.py [--configs experiments/configs/*.json] [--scale paper|reduced]
         [--backend fast|bluesky] [--episodes 1000] [--out runs/reproduce]
 
-Each config (one JSON per run: policy, layers, seed, updates, envs, horizon) is trained with
+Each config (one JSON per run: policy, layers, seed, updates, envs, horizon; optionally
+``"signed_speed_deviation": true``, not the paper's ownship feature) is trained with
 ``python -m marl_sa.train`` into OUT/<config name> (resumed if it was interrupted), then every trained
 policy is evaluated in BlueSky with ``python -m marl_sa.evaluate`` on cases a, b, c and the training
 sector beside the ``none`` and ``mvp`` baselines; the paper's results table (tab:model-safety) is written
@@ -50,6 +51,8 @@ def main(argv=None) -> int:
         train = ["marl_sa.train", "--policy", cfg["policy"], "--layers", str(cfg["layers"]),
                  "--seed", str(cfg["seed"]), "--updates", str(cfg["updates"]), "--envs", str(cfg["envs"]),
                  "--horizon", str(cfg["horizon"]), "--backend", args.backend, "--out", str(run_dir)]
+        if cfg.get("signed_speed_deviation", False):
+            train.append("--signed-speed-deviation")
         if (run_dir / "checkpoint_last.safetensors").exists():
             train.append("--resume")
         if not (run_dir / "policy.safetensors").exists():

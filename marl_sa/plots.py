@@ -376,8 +376,9 @@ _SEED_SUFFIX = re.compile(r"-s\d+$")
 
 
 def configuration(run_dir: Path) -> tuple[str, str]:
-    """(key, label) of a run: its config.json policy, layers and training backend, else the folder name minus
-    -s<seed>. Runs of one key are seeds of one configuration; runs trained on different backends are not."""
+    """(key, label) of a run: its config.json policy, layers, training backend, ownship feature and starting
+    weights, else the folder name minus -s<seed>. Runs of one key are seeds of one configuration; runs that
+    differ in any of these are not."""
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():
         try:
@@ -390,6 +391,10 @@ def configuration(run_dir: Path) -> tuple[str, str]:
                 key, label = f"{policy}-{layers}", f"{layers}-layer {policy}"
             if "backend" in cfg:
                 key, label = f"{key}@{cfg['backend']}", f"{label}, {cfg['backend']} backend"
+            if cfg.get("signed_speed_deviation"):
+                key, label = f"{key}+signed", f"{label}, signed speed deviation"
+            if cfg.get("init_from"):
+                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {Path(cfg['init_from']).parent.name}"
             return key, label
         except (ValueError, KeyError, TypeError):
             pass

@@ -126,6 +126,12 @@ def test_ema_and_configurations(tmp_path):
     cfg = json.loads((a / "config.json").read_text())
     (a / "config.json").write_text(json.dumps(dict(cfg, backend="fast")))
     assert plots.configuration(a) == ("transformer-2@fast", "2-layer transformer, fast backend")
+    # So are runs with the signed ownship feature, and runs started from another run's weights.
+    (a / "config.json").write_text(json.dumps(dict(cfg, backend="fast", signed_speed_deviation=True,
+                                                   init_from="checkpoints/transformer-1/policy")))
+    key, label = plots.configuration(a)
+    assert key.startswith("transformer-2@fast+signed") and key != "transformer-2@fast+signed"
+    assert label == "2-layer transformer, fast backend, signed speed deviation, from transformer-1"
 
 
 def test_training_curves_png(tmp_path):
