@@ -81,6 +81,11 @@ def compare(fast_log, bs_log):
     return first, same / max(total, 1), d_pos
 
 
+def _pair(fast_ep, bs_ep, key: str) -> str:
+    vals = [ep.get(key, math.nan) if ep else math.nan for ep in (fast_ep, bs_ep)]
+    return " / ".join(f"{v:.4g}" for v in vals)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("policy", help="a policy checkpoint (safetensors + JSON pair)")
@@ -103,12 +108,9 @@ def main(argv=None) -> int:
             bs_log, bs_ep = fly_bluesky(model, plan, worker_seed, args.max_steps, workdir)
             first, share, d_pos = compare(fast_log, bs_log)
 
-            def pair(key):
-                vals = [ep.get(key, math.nan) if ep else math.nan for ep in (fast_ep, bs_ep)]
-                return " / ".join(f"{v:.3g}" for v in vals)
-
             print(f"| {seed} | {len(bs_log)} | {'none' if first is None else f'{first:.0f}'} | {share:.4f} "
-                  f"| {d_pos:.2g} | {pair('nmacs')} | {pair('los_time_s')} | {pair('speed_adherence')} |",
+                  f"| {d_pos:.2g} | {_pair(fast_ep, bs_ep, 'nmacs')} | {_pair(fast_ep, bs_ep, 'los_time_s')} "
+                  f"| {_pair(fast_ep, bs_ep, 'speed_adherence')} |",
                   flush=True)
     return 0
 
