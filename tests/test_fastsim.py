@@ -16,7 +16,10 @@ end and restart, each removal rule, and the EC35 speed response measured in Blue
 from __future__ import annotations
 
 import inspect
+import subprocess
+import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -605,3 +608,19 @@ def test_speed_response_measured_in_bluesky():
     assert seen[28] == pytest.approx(6.6550, abs=1e-3), "1 m/s read as Mach 1: full acceleration, 3.5 m/s^2 TAS"
     assert seen[-1] == pytest.approx(136.8478, abs=1e-3), "vmax applies to TAS"
     assert (fastsim.outside_mach_band(np.array([0.05, 0.5, 1.5, 2.0, 3.0])) == [0.05, 0.0, 2.0, 2.0, 3.0]).all()
+
+
+@pytest.mark.slow
+def test_a_trained_policy_flies_the_same_in_closed_loop(tmp_path):
+    """The shipped policy choosing every advisory from what each backend shows it: the same advisories
+    every aircraft-second of 1500 s of a training-sector episode, positions to a micrometre."""
+    repo = Path(__file__).resolve().parent.parent
+    res = subprocess.run([sys.executable, "experiments/closed_loop_backends.py", "checkpoints/transformer-1/policy",
+                          "--episodes", "1", "--seed", "7", "--max-steps", "1500"],
+                         cwd=repo, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    row = [c.strip() for c in res.stdout.strip().splitlines()[-1].strip("|").split("|")]
+    print("\n" + res.stdout)
+    assert row[0] == "7" and int(row[1]) == 1500
+    assert row[2] == "none" and row[3] == "1.0000", "the policy told the backends apart"
+    assert float(row[4]) < 1e-6
