@@ -611,7 +611,7 @@ def test_speed_response_measured_in_bluesky():
 
 
 @pytest.mark.slow
-def test_a_trained_policy_flies_the_same_in_closed_loop(tmp_path):
+def test_a_trained_policy_flies_the_same_in_closed_loop():
     """The shipped policy choosing every advisory from what each backend shows it: the same advisories
     every aircraft-second of 1500 s of a training-sector episode, positions to a micrometre."""
     repo = Path(__file__).resolve().parent.parent
