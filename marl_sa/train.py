@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from marl_sa import checkpoint
+from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.metrics import ADHERENCE_TOL_MPS
 from marl_sa.policy import PolicyConfig, make_policy
@@ -59,6 +60,10 @@ class Args:
     threads: int = 1  # torch threads: the env workers share the 2 cores; 2 threads spin and lose under load
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
+    # The reward weights the paper leaves open (alpha_conflict, alpha_los; alpha_v = 1 is implied by its returns).
+    alpha_v: float = DEFAULT_REWARD_CONFIG.alpha_v
+    alpha_conflict: float = DEFAULT_REWARD_CONFIG.alpha_conflict
+    alpha_los: float = DEFAULT_REWARD_CONFIG.alpha_los
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def to_dict(self) -> dict:
@@ -86,6 +91,9 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
                         "which hides whether an aircraft is below or above its desired speed")
+    for name in ("alpha_v", "alpha_conflict", "alpha_los"):
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(Args, name),
+                       help=f"reward weight {name} (default {getattr(Args, name)}; see marl_sa/reward.py)")
     p.add_argument("--init-from", default=None, metavar="POLICY",
                    help="initialise the weights from this policy (safetensors + JSON pair, same kind and "
                         "layers; its ownship-feature setting may differ) with a fresh optimiser")
@@ -104,7 +112,11 @@ def parse_args(argv=None) -> Args:
     args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
                 seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
                 threads=ns.threads, signed_speed_deviation=ns.signed_speed_deviation,
-                init_from=ns.init_from, ppo=ppo)
+                init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
+                alpha_los=ns.alpha_los, ppo=ppo)
+    for name in ("alpha_v", "alpha_conflict", "alpha_los"):
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0.0):
+            p.error(f"--{name.replace('_', '-')} must be a finite number >= 0")
     if args.init_from is not None and args.resume:
         p.error("--init-from starts a run; --resume continues one: give one of them")
     for name in ("updates", "envs", "horizon", "layers", "threads"):
@@ -209,14 +221,17 @@ class Rollout:
 
 
 def make_vector_env(args: Args, seed: int):
+    reward_cfg = replace(DEFAULT_REWARD_CONFIG, alpha_v=args.alpha_v, alpha_conflict=args.alpha_conflict,
+                         alpha_los=args.alpha_los)
+    config = EnvConfig(case=args.case, controller=ControllerConfig(reward=reward_cfg))
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
 
-        return VectorEnv(args.envs, seed, EnvConfig(case=args.case))
+        return VectorEnv(args.envs, seed, config)
     if args.backend == "fast":
         from marl_sa.fastsim import FastVectorEnv
 
-        return FastVectorEnv(args.envs, seed, EnvConfig(case=args.case))
+        return FastVectorEnv(args.envs, seed, config)
     raise ValueError(f"unknown backend {args.backend!r}")
 
 

@@ -119,10 +119,11 @@ def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     out = tmp_path / "run"
     # --lr 0: the PPO step moves nothing, so the run's policy must be the source's weights exactly.
     res = _train(out, "--updates", "1", "--backend", "fast", "--signed-speed-deviation",
-                 "--init-from", str(tmp_path / "source"), "--lr", "0")
+                 "--init-from", str(tmp_path / "source"), "--lr", "0", "--alpha-conflict", "0.5")
     assert res.returncode == 0, res.stderr[-3000:]
     model, cfg, _ = load_policy(out / "policy")
-    assert cfg.signed_speed_deviation and json.loads((out / "config.json").read_text())["init_from"]
+    run_cfg = json.loads((out / "config.json").read_text())
+    assert cfg.signed_speed_deviation and run_cfg["init_from"] and run_cfg["alpha_conflict"] == 0.5
     for k, v in source.state_dict().items():
         assert torch.equal(model.state_dict()[k], v), k
     res = _train(tmp_path / "bad", "--updates", "1", "--backend", "fast", "--layers", "2",
@@ -130,6 +131,17 @@ def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     assert res.returncode != 0 and "--init-from" in res.stderr and "--layers" in res.stderr
     res = _train(tmp_path / "bad2", "--updates", "1", "--init-from", str(tmp_path / "nowhere"), timeout=60)
     assert res.returncode != 0 and "--init-from" in res.stderr
+
+
+def test_reward_weights_reach_the_training_environments():
+    from marl_sa.train import Args, make_vector_env
+
+    vec = make_vector_env(Args(backend="fast", envs=1, alpha_v=2.0, alpha_conflict=0.5, alpha_los=0.25), seed=0)
+    try:
+        got = vec.config.controller.reward
+        assert (got.alpha_v, got.alpha_conflict, got.alpha_los, got.nmac_penalty) == (2.0, 0.5, 0.25, 100.0)
+    finally:
+        vec.close()
 
 
 def test_resume_without_checkpoint_says_what_to_do(tmp_path):
@@ -141,6 +153,8 @@ def test_resume_without_checkpoint_says_what_to_do(tmp_path):
 def test_bad_arguments_exit_2(tmp_path):
     res = _train(tmp_path / "x", "--updates", "0", timeout=60)
     assert res.returncode == 2 and "--updates must be at least 1" in res.stderr
+    res = _train(tmp_path / "x", "--alpha-conflict", "-1", timeout=60)
+    assert res.returncode == 2 and "--alpha-conflict must be a finite number >= 0" in res.stderr
 
 
 def _step(keys, terminated, truncated, values, rewards, final=None):
