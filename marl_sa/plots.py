@@ -376,8 +376,8 @@ _SEED_SUFFIX = re.compile(r"-s\d+$")
 
 
 def configuration(run_dir: Path) -> tuple[str, str]:
-    """(key, label) of a run: its config.json policy, layers, training backend, ownship feature and starting
-    weights, else the folder name minus -s<seed>. Runs of one key are seeds of one configuration; runs that
+    """(key, label) of a run: its config.json policy, layers, training backend, ownship feature, reward
+    weights and starting weights, else the folder name minus -s<seed>. Runs of one key are seeds of one configuration; runs that
     differ in any of these are not."""
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():
@@ -393,8 +393,11 @@ def configuration(run_dir: Path) -> tuple[str, str]:
                 key, label = f"{key}@{cfg['backend']}", f"{label}, {cfg['backend']} backend"
             if cfg.get("signed_speed_deviation"):
                 key, label = f"{key}+signed", f"{label}, signed speed deviation"
+            for name, default in (("alpha_v", 1.0), ("alpha_conflict", 1.0), ("alpha_los", 1.0)):
+                if cfg.get(name, default) != default:
+                    key, label = f"{key}+{name}={cfg[name]:g}", f"{label}, {name} {cfg[name]:g}"
             if cfg.get("init_from"):
-                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {Path(cfg['init_from']).parent.name}"
+                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {cfg['init_from']}"
             return key, label
         except (ValueError, KeyError, TypeError):
             pass

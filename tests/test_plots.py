@@ -128,10 +128,11 @@ def test_ema_and_configurations(tmp_path):
     assert plots.configuration(a) == ("transformer-2@fast", "2-layer transformer, fast backend")
     # So are runs with the signed ownship feature, and runs started from another run's weights.
     (a / "config.json").write_text(json.dumps(dict(cfg, backend="fast", signed_speed_deviation=True,
-                                                   init_from="checkpoints/transformer-1/policy")))
+                                                   alpha_conflict=0.5, init_from="checkpoints/transformer-1/policy")))
     key, label = plots.configuration(a)
-    assert key.startswith("transformer-2@fast+signed") and key != "transformer-2@fast+signed"
-    assert label == "2-layer transformer, fast backend, signed speed deviation, from transformer-1"
+    assert key.startswith("transformer-2@fast+signed+alpha_conflict=0.5<")
+    assert label == ("2-layer transformer, fast backend, signed speed deviation, alpha_conflict 0.5, "
+                     "from checkpoints/transformer-1/policy")
 
 
 def test_training_curves_png(tmp_path):
