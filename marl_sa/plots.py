@@ -377,8 +377,8 @@ _SEED_SUFFIX = re.compile(r"-s\d+$")
 
 def configuration(run_dir: Path) -> tuple[str, str]:
     """(key, label) of a run: its config.json policy, layers, training backend, ownship feature, reward
-    weights and starting weights, else the folder name minus -s<seed>. Runs of one key are seeds of one configuration; runs that
-    differ in any of these are not."""
+    weights and starting weights, else the folder name minus -s<seed>. Runs of one key are seeds of one
+    configuration; runs that differ in any of these are not."""
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():
         try:
