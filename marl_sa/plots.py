@@ -446,9 +446,13 @@ def plot_curves(run_dirs: Sequence[Path], out_png: Path, alpha: float = EMA_ALPH
         ax.set_xlabel("update")
         ax.set_ylabel(ylabel)
         ax.grid(True, lw=0.3, alpha=0.5)
-    axes[0].legend(fontsize=8)
+    # Below both panels, one configuration a line: labels are long and would hide the curves inside a panel.
+    handles, labels = axes[0].get_legend_handles_labels()
+    legend_in = 0.2 * len(labels) + 0.3
+    fig.set_figheight(4.2 + legend_in)
+    fig.legend(handles, labels, loc="lower center", ncol=1, fontsize=8, frameon=False)
     fig.suptitle(f"Training curves: mean over seeds, min-max band, EMA alpha = {alpha:g}", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, legend_in / (4.2 + legend_in), 1.0, 1.0))
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png)
     plt.close(fig)
