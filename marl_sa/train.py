@@ -36,6 +36,7 @@ from marl_sa.reward import DEFAULT_REWARD_CONFIG
 
 # The reward an aircraft gets in NMAC, and nowhere else: counting it counts NMAC aircraft in the rollout.
 NMAC_REWARD = -DEFAULT_REWARD_CONFIG.nmac_penalty
+REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig fields a run may set
 METRIC_COLUMNS = (
     "update", "env_steps", "transitions", "lambda_return", "mean_reward", "entropy", "policy_loss",
     "value_loss", "approx_kl", "clip_fraction", "episodes", "nmacs", "los_s", "speed_adherence",
@@ -91,7 +92,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
                         "which hides whether an aircraft is below or above its desired speed")
-    for name in ("alpha_v", "alpha_conflict", "alpha_los"):
+    for name in REWARD_WEIGHTS:
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(Args, name),
                        help=f"reward weight {name} (default {getattr(Args, name)}; see marl_sa/reward.py)")
     p.add_argument("--init-from", default=None, metavar="POLICY",
@@ -114,7 +115,7 @@ def parse_args(argv=None) -> Args:
                 threads=ns.threads, signed_speed_deviation=ns.signed_speed_deviation,
                 init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
                 alpha_los=ns.alpha_los, ppo=ppo)
-    for name in ("alpha_v", "alpha_conflict", "alpha_los"):
+    for name in REWARD_WEIGHTS:
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0.0):
             p.error(f"--{name.replace('_', '-')} must be a finite number >= 0")
     if args.init_from is not None and args.resume:
@@ -221,8 +222,7 @@ class Rollout:
 
 
 def make_vector_env(args: Args, seed: int):
-    reward_cfg = replace(DEFAULT_REWARD_CONFIG, alpha_v=args.alpha_v, alpha_conflict=args.alpha_conflict,
-                         alpha_los=args.alpha_los)
+    reward_cfg = replace(DEFAULT_REWARD_CONFIG, **{name: getattr(args, name) for name in REWARD_WEIGHTS})
     config = EnvConfig(case=args.case, controller=ControllerConfig(reward=reward_cfg))
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
