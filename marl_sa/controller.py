@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from marl_sa import features, metrics
-from marl_sa.reward import RewardConfig, reward
+from marl_sa.reward import RewardConfig, reward_of
 from marl_sa.sim import Snapshot
 from marl_sa.units import KT_TO_MPS, NM_TO_M
 
@@ -97,6 +97,9 @@ class Controller:
     def __init__(self, cfg: ControllerConfig | None = None):
         self.cfg = cfg or ControllerConfig()
         self.reset()
+        m, r = self.metrics, self.cfg.reward
+        self._h_min_m = min(m.h_pz_m, m.h_nmac_m, r.h_pz_m, r.h_nmac_m)
+        self._same_zones = (m.r_pz_m, m.h_pz_m) == (r.r_pz_m, r.h_pz_m)
 
     def reset(self) -> None:
         self._records: dict[str, _Record] = {}
@@ -156,6 +159,7 @@ class Controller:
             desired[k] = rec.desired_cas_mps
             deadline[k] = math.inf if rec.deadline_s is None else rec.deadline_s
         seen = np.logical_or(np.fromiter((rec.lnav_seen for rec in records), dtype=bool, count=n), snap.lnav)
+        desired.flags.writeable = False  # shared by every tick built from these rows
         first = float(np.fmin.reduce(deadline)) if n else math.inf
         rows = _Rows(snap.callsigns, records, desired, deadline, first, seen)
         if complete:  # a deadline still unknown is asked for again next second
@@ -185,21 +189,26 @@ class Controller:
         cfg = self.cfg
         n = snap.n
         rows = self._records_of(snap, route_remaining_m)
-        desired, deadline = rows.desired_cas_mps.copy(), rows.deadline_s
+        desired, deadline = rows.desired_cas_mps, rows.deadline_s  # read-only: the cached rows' own arrays
 
         # Aircraft closer in altitude than every vertical limit (one flight level: all of our airspaces) are
         # vertically within each other's zones; no altitudes says the same and spares the (N, N) vertical work.
-        h_min_m = min(self.metrics.h_pz_m, self.metrics.h_nmac_m, cfg.reward.h_pz_m, cfg.reward.h_nmac_m)
-        alt_m = snap.alt_m if n and float(snap.alt_m.max() - snap.alt_m.min()) >= h_min_m else None
-        # The pairwise geometry once for metrics, reward and features.
+        alt_m = snap.alt_m
+        if not n or float(alt_m.max() - alt_m.min()) < self._h_min_m:
+            alt_m = None
+        # The pairwise geometry and the speed deviation once for metrics, reward and features.
         pairs = metrics.pairwise(snap.pos_m, snap.vel_mps, alt_m)
-        events = self.metrics.update(snap.callsigns, snap.pos_m, alt_m, snap.cas_mps, desired, dt_s=dt_s,
-                                     pairs=pairs)
+        deviation = snap.cas_mps - desired
+        abs_deviation = np.abs(deviation)
+        events = self.metrics.add_second(snap.callsigns, pairs, alt_m, abs_deviation, dt_s)
 
         rewards = None
         if with_reward:
-            terms = reward(snap.pos_m, snap.vel_mps, snap.cas_mps, desired, snap.vmax_mps, cfg.reward,
-                           alt_m=alt_m, pairs=pairs)
+            rcfg = cfg.reward
+            los, nmac = pairs.separation_masks(rcfg.r_pz_m, rcfg.r_nmac_m, rcfg.h_pz_m, rcfg.h_nmac_m, alt_m)
+            # The metrics' zones are the reward's (the defaults): their LoS pairs tell whether any pair is in LoS.
+            any_los = bool(events.los_pairs) if self._same_zones else None
+            terms = reward_of(pairs, abs_deviation, snap.vmax_mps - rcfg.v_min_mps, rcfg, alt_m, los, nmac, any_los)
             rewards = dict(zip(snap.callsigns, terms.reward.tolist(), strict=True))
 
         removed: dict[str, str] = {}
@@ -229,10 +238,10 @@ class Controller:
         else:  # most seconds: everyone stays, no row selection
             keep, callsigns = slice(None), snap.callsigns
         if with_features:
-            own, intr, mask, _ = features.observe_within(
-                snap.pos_m[keep], snap.vel_mps[keep], snap.heading_deg[keep], snap.cas_mps[keep],
-                desired[keep], cfg.max_range_m, cfg.reward.r_pz_m, cfg.reward.r_nmac_m,
-                alt_m=snap.alt_m[keep], max_vertical_m=cfg.max_vertical_m, pairs=pairs,
+            own, intr, mask, _ = features.observe_pairs(
+                pairs, snap.heading_deg[keep], features.ownship_columns(snap.cas_mps[keep], deviation[keep]),
+                cfg.max_range_m, cfg.reward.r_pz_m, cfg.reward.r_nmac_m, alt_m=snap.alt_m[keep],
+                max_vertical_m=cfg.max_vertical_m,
             )
         else:  # metrics only (no advisories): skip the pairwise features
             m = len(callsigns)

@@ -66,13 +66,19 @@ def _validated(pos_m, vel_mps, heading_deg, cas_mps, desired_cas_mps):
 
 
 def _ownship_features(cas: np.ndarray, desired: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    return ownship_columns(cas, cas - desired, dtype)
+
+
+def ownship_columns(cas_mps: np.ndarray, deviation_mps: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+    """The ownship columns (N, 2) [cas, cas - desired] from cas_mps and deviation_mps = cas - desired (N,),
+    m/s (a caller that has the deviation already: the controller)."""
     # The deviation keeps its sign: the paper's network sees only |cas - desired| (the policy folds it,
     # `PolicyConfig.signed_speed_deviation`), but with the absolute value alone a policy at 95 kt 15 kt off
     # cannot tell a desired 80 kt from 110 kt, so the observation carries the information and the
     # network's config decides what it uses.
-    own = np.empty((cas.shape[0], N_OWNSHIP_FEATURES), dtype=dtype)
-    own[:, 0] = cas
-    np.subtract(cas, desired, out=own[:, 1])
+    own = np.empty((cas_mps.shape[0], N_OWNSHIP_FEATURES), dtype=dtype)
+    own[:, 0] = cas_mps
+    own[:, 1] = deviation_mps
     return own
 
 
@@ -91,10 +97,10 @@ def _pair_features(
     Computed in float64 and rounded to `dtype` on the way out."""
     # sqrt of the squares rather than hypot: only correctly rounded ufuncs here, so a pair gives the same
     # bits whichever batch shape it is computed in (observe and observe_within must agree).
-    apart = d_m > 0.0
-    if apart.all():  # (2, ...): the radial unit vector (ex, ey)
+    if not d_m.size or d_m.min() > 0.0:  # (2, ...): the radial unit vector (ex, ey)
         e = rel[:2] / d_m
     else:
+        apart = d_m > 0.0
         # Coincident aircraft have no bearing; taking the ownship's heading as the radial axis keeps every
         # column finite and puts the intruder dead ahead.
         e = np.where(apart, rel[:2] / np.where(apart, d_m, 1.0), cos_sin_phi)
@@ -244,45 +250,71 @@ def observe_within(
     if pairs is not None and (pairs.n != n or pairs.dv2_m2ps2 is None):
         raise ValueError(f"pairs must be metrics.pairwise of these {n} positions and velocities")
 
+    if pairs is not None:
+        return observe_pairs(pairs, heading, _ownship_features(cas, desired, np.float32), max_range_m, r_pz_m,
+                             r_nmac_m, alt_m, max_vertical_m, max_intruders)
     # The screen is the only O(N^2) work, so it runs on squared distances (no square root) and in place
     # (fewer N x N temporaries): the budget is 875 aircraft well under 50 ms.
-    if pairs is not None:
-        d2_m2 = pairs.d2_m2
-    else:
-        d2_m2 = np.subtract.outer(pos[:, 0], pos[:, 0])
-        np.multiply(d2_m2, d2_m2, out=d2_m2)
-        dy_m = np.subtract.outer(pos[:, 1], pos[:, 1])
-        np.multiply(dy_m, dy_m, out=dy_m)
-        d2_m2 += dy_m
+    d2_m2 = np.subtract.outer(pos[:, 0], pos[:, 0])
+    np.multiply(d2_m2, d2_m2, out=d2_m2)
+    dy_m = np.subtract.outer(pos[:, 1], pos[:, 1])
+    np.multiply(dy_m, dy_m, out=dy_m)
+    d2_m2 += dy_m
+    candidates, pair_flat, rows, cols = _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, None)
+    values = _features_of_pairs(pos, vel, heading, rows, cols, r_pz_m, r_nmac_m, np.float32)  # (7, M)
+    return _padded(_ownship_features(cas, desired, np.float32), values, candidates, pair_flat, rows, cols, n)
+
+
+def observe_pairs(
+    pairs: PairGeometry,
+    heading_deg: np.ndarray,
+    ownship: np.ndarray,
+    max_range_m: float,
+    r_pz_m: float = R_PZ_M,
+    r_nmac_m: float = R_NMAC_M,
+    alt_m=None,
+    max_vertical_m: float | None = None,
+    max_intruders: int | None = None,
+) -> IntruderBatch:
+    """`observe_within` for a caller that holds the snapshot's geometry (`metrics.pairwise`, with
+    velocities), the headings (N,) as float64 compass deg and the ownship columns (N, 2) float32 (the
+    controller, which computes cas - desired once for reward, metrics and features). The same values,
+    without re-checking the inputs."""
+    n = pairs.n
+    candidates, pair_flat, rows, cols = _screen(pairs.d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders,
+                                                pairs)
+    # The pairs' own entries: the same subtractions and square root, so the same bits.
+    rel = pairs.rel.reshape(pairs.rel.shape[0], -1).take(pair_flat, axis=1)
+    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), _cos_sin_heading(heading_deg).take(rows, axis=1),
+                            r_pz_m, r_nmac_m, np.float32)  # (7, M)
+    return _padded(ownship, values, candidates, pair_flat, rows, cols, n)
+
+
+def _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, pairs):
+    """(candidates (N, N) bool or None for all pairs, flat index, row, column) of the pairs to observe."""
     range2_m2 = max_range_m * max_range_m
     if (n > 1 and max_vertical_m is None and (max_intruders is None or max_intruders >= n - 1)
             and d2_m2.max() <= range2_m2):
         # Everyone sees everyone (a sector's traffic): the pairs are the same every second.
-        candidates = None
         pair_flat, rows, cols = _all_pairs(n)
-    else:
-        candidates = d2_m2 <= range2_m2
-        candidates.flat[:: n + 1] = False
-        if max_vertical_m is not None:
-            alt = _as_per_aircraft(alt_m, "alt_m", n)
-            dz_m = pairs.vertical_m(alt) if pairs is not None else np.abs(alt[None, :] - alt[:, None])
-            candidates &= dz_m <= max_vertical_m
-        if max_intruders is not None:
-            candidates = _nearest_first(candidates, d2_m2, max_intruders)
-        # Row-major order puts each row's intruders in ascending j; flat indices are faster than 2-D ones.
-        pair_flat = candidates.ravel().nonzero()[0]
-        rows = pair_flat // max(n, 1)
-        cols = pair_flat - rows * n
-    cos_sin = _cos_sin_heading(heading)
-    if pairs is not None:
-        # The pairs' own entries: the same subtractions and square root, so the same bits.
-        rel = pairs.rel.reshape(pairs.rel.shape[0], -1).take(pair_flat, axis=1)
-        values = _pair_features(rel, pairs.d_m.ravel().take(pair_flat), cos_sin.take(rows, axis=1),
-                                r_pz_m, r_nmac_m, np.float32)  # (7, M)
-    else:
-        values = _features_of_pairs(pos, vel, heading, rows, cols, r_pz_m, r_nmac_m, np.float32)  # (7, M)
-    ownship = _ownship_features(cas, desired, np.float32)
+        return None, pair_flat, rows, cols
+    candidates = d2_m2 <= range2_m2
+    candidates.reshape(-1)[:: n + 1] = False
+    if max_vertical_m is not None:
+        alt = _as_per_aircraft(alt_m, "alt_m", n)
+        dz_m = pairs.vertical_m(alt) if pairs is not None else np.abs(alt[None, :] - alt[:, None])
+        candidates &= dz_m <= max_vertical_m
+    if max_intruders is not None:
+        candidates = _nearest_first(candidates, d2_m2, max_intruders)
+    # Row-major order puts each row's intruders in ascending j; flat indices are faster than 2-D ones.
+    pair_flat = candidates.ravel().nonzero()[0]
+    rows = pair_flat // max(n, 1)
+    cols = pair_flat - rows * n
+    return candidates, pair_flat, rows, cols
 
+
+def _padded(ownship, values, candidates, pair_flat, rows, cols, n) -> IntruderBatch:
+    """The pairs' columns values (7, M) as each row's intruders, padded to the largest count."""
     if n and pair_flat.size == n * (n - 1):  # every other aircraft in range: no padding
         k = n - 1
         intruders = np.ascontiguousarray(values.T)
@@ -298,4 +330,5 @@ def observe_within(
     mask[flat] = True
     index = np.full(n * k, -1, dtype=np.int64)
     index[flat] = cols
-    return IntruderBatch(ownship, intruders.reshape(n, k, N_INTRUDER_FEATURES), mask.reshape(n, k), index.reshape(n, k))
+    return IntruderBatch(ownship, intruders.reshape(n, k, N_INTRUDER_FEATURES), mask.reshape(n, k),
+                         index.reshape(n, k))

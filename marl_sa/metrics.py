@@ -67,8 +67,8 @@ def _masks(
         los &= dz_m < h_pz_m
         nmac &= dz_m < h_nmac_m
     step = los.shape[0] + 1
-    los.flat[::step] = False  # the diagonal; cheaper than np.fill_diagonal for a few aircraft
-    nmac.flat[::step] = False
+    los.reshape(-1)[::step] = False  # the diagonal; cheaper than np.fill_diagonal or .flat for a few aircraft
+    nmac.reshape(-1)[::step] = False
     return los, nmac
 
 
@@ -120,11 +120,13 @@ class PairGeometry:
     def __init__(self, rel: np.ndarray, dz_m: np.ndarray | None) -> None:
         self.n = rel.shape[1]
         # (4, N, N) as [dx_m, dy_m, dvx_mps, dvy_mps], or (2, N, N) without velocities: state_j - state_i
-        self.rel = _read_only(rel)
+        rel.flags.writeable = False
+        self.rel = rel
         sq = rel * rel
         # dx * dx + dy * dy, the expression of every consumer, so that a LoS is the same bit everywhere
-        self.d2_m2 = _read_only(np.add(sq[0], sq[1]))
-        self.d_m = _read_only(np.sqrt(self.d2_m2))
+        self.d2_m2 = d2 = np.add(sq[0], sq[1])
+        self.d_m = d = np.sqrt(d2)
+        d2.flags.writeable = d.flags.writeable = False
         self.dv2_m2ps2 = _read_only(np.add(sq[2], sq[3])) if rel.shape[0] == 4 else None
         self.dz_m = None if dz_m is None else _read_only(dz_m)  # |alt_i - alt_j| in m
         self._masks: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -176,7 +178,7 @@ def pairwise(pos_m, vel_mps=None, alt_m=None) -> PairGeometry:
         vel = as_xy(vel_mps, "vel_mps")
         if vel.shape != pos.shape:
             raise ValueError(f"vel_mps must have shape {pos.shape}, got {vel.shape}")
-        state = np.concatenate((pos, vel), axis=1).T  # (4, N)
+        state = np.concatenate((pos.T, vel.T))  # (4, N)
     # One subtraction for all components, each contiguous: rel[c, i, j] = state[c, j] - state[c, i].
     rel = state[:, None, :] - state[:, :, None]
     dz_m = None if alt_m is None else _vertical_distance_m(alt_m, pos.shape[0])
@@ -219,6 +221,7 @@ class EpisodeMetrics:
         self.h_pz_m = h_pz_m
         self.h_nmac_m = h_nmac_m
         self.adherence_tol_mps = adherence_tol_mps
+        self._nmac_within_los = r_nmac_m <= r_pz_m and h_nmac_m <= h_pz_m
         self._nmac_pairs: set[tuple[str, str]] = set()
         self._callsigns: set[str] = set()
         self._removed: dict[str, set[str]] = {cause: set() for cause in STANDARD_REMOVAL_CAUSES}
@@ -260,17 +263,33 @@ class EpisodeMetrics:
 
         los, nmac = separation_masks(pos, alt_m, self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m,
                                      pairs=pairs)
-        events = StepEvents(_callsign_pairs(callsigns, los), _callsign_pairs(callsigns, nmac))
+        return self._add(callsigns, los, nmac, np.abs(cas - desired), dt_s)
 
-        self._nmac_pairs.update(events.nmac_pairs)
+    def add_second(self, callsigns: Sequence[str], pairs: PairGeometry, alt_m, speed_deviation_mps: np.ndarray,
+                   dt_s: float = 1.0) -> StepEvents:
+        """`update` for a caller that already holds the snapshot's geometry and |cas - desired| (N,) in m/s
+        (the controller, which shares them with the reward): the same sums, without re-checking the
+        inputs. ``pairs`` is `pairwise` of the snapshot, alt_m as given to it (or None)."""
+        los, nmac = pairs.separation_masks(self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m, alt_m)
+        return self._add(callsigns, los, nmac, speed_deviation_mps, dt_s)
+
+    def _add(self, callsigns: Sequence[str], los: np.ndarray, nmac: np.ndarray, speed_deviation_mps: np.ndarray,
+             dt_s: float) -> StepEvents:
+        n = len(callsigns)
+        los_pairs = _callsign_pairs(callsigns, los)
+        # NMAC lies within LoS when its limits do (the defaults): no LoS, then no NMAC to look for.
+        nmac_pairs = _callsign_pairs(callsigns, nmac) if los_pairs or not self._nmac_within_los else []
+        if nmac_pairs:
+            self._nmac_pairs.update(nmac_pairs)
         self._callsigns.update(callsigns)
-        self._los_time_s += dt_s * len(events.los_pairs)
+        self._los_time_s += dt_s * len(los_pairs)
         self._sim_time_s += dt_s
         self._aircraft_s += dt_s * n
-        adherent = np.abs(cas - desired) <= self.adherence_tol_mps
-        self._adherent_aircraft_s += dt_s * int(np.count_nonzero(adherent))
-        self._density = max(self._density, n)
-        return events
+        adherent = np.less_equal(speed_deviation_mps, self.adherence_tol_mps)
+        self._adherent_aircraft_s += dt_s * np.count_nonzero(adherent)
+        if n > self._density:
+            self._density = n
+        return StepEvents(los_pairs, nmac_pairs)
 
     def record_removal(self, callsign: str, cause: str) -> None:
         """Note that `callsign` left the traffic for `cause` (e.g. "destination", "eta", "nmac").

@@ -80,20 +80,26 @@ def _entry_time_s(pairs: PairGeometry, r_pz_m: float, dz_m: np.ndarray | None, h
     # The smaller root as c / (-b + sqrt(disc)) avoids cancellation and division by a tiny a; its
     # denominator is at least -b > 0 wherever it is used. c can be a rounding below 0 on the boundary,
     # hence the floor at 0.
-    enters = pairs.d_m > r_pz_m
-    enters &= b < 0.0
+    enters = b < 0.0
     enters &= disc >= 0.0
+    if row_min and not enters.any():  # nobody closing in on a path to the circle: most seconds of a quiet sector
+        return _inf_row(pairs.n)
+    enters &= pairs.d_m > r_pz_m
     enters &= a > MIN_RELATIVE_SPEED_MPS**2
     if dz_m is not None:
         enters &= dz_m < h_pz_m
-    if row_min and not enters.any():  # nobody closing in: most seconds in a quiet sector
-        return np.full(pairs.n, np.inf)
     denom = np.sqrt(np.maximum(disc, 0.0, out=disc), out=disc)
     denom -= b  # sqrt(disc) - b is -b + sqrt(disc) to the bit
     t_s = np.full(c.shape, np.inf)
     np.divide(c, denom, out=t_s, where=enters)
     np.maximum(t_s, 0.0, out=t_s, where=enters)
     return t_s.min(axis=1, initial=np.inf) if row_min else t_s
+
+
+def _inf_row(n: int) -> np.ndarray:
+    out = np.empty(n)
+    out.fill(np.inf)  # np.full's own overhead is twice this at a few aircraft
+    return out
 
 
 def time_to_los_s(pos_m, vel_mps, r_pz_m: float, alt_m=None, h_pz_m: float = H_PZ_M, *,
@@ -157,14 +163,31 @@ def reward(
         v_max = np.broadcast_to(v_max, (n,))
 
     los, nmac = separation_masks(pos_m, alt_m, cfg.r_pz_m, cfg.r_nmac_m, cfg.h_pz_m, cfg.h_nmac_m, pairs=pairs)
-    in_nmac = nmac.any(axis=1)
-    in_los = los.any(axis=1)
+    return reward_of(pairs, np.abs(cas - desired), v_max - cfg.v_min_mps, cfg, alt_m, los, nmac)
+
+
+def reward_of(pairs: PairGeometry, speed_deviation_mps: np.ndarray, span_mps, cfg: RewardConfig, alt_m,
+              los: np.ndarray, nmac: np.ndarray, any_los: bool | None = None) -> RewardOutput:
+    """`reward` from what a caller already holds for the snapshot (the controller, which shares it with the
+    metrics): its geometry ``pairs``, |cas - desired| (N,) m/s, v_max - v_min (scalar or (N,)) m/s, alt_m
+    as given to ``pairs`` (or None), the `separation_masks` of cfg's radii and, when known, whether any pair
+    is in LoS. Inputs are not checked again."""
+    n = pairs.n
+    if any_los is None:
+        any_los = bool(los.any())
+    in_los = los.any(axis=1) if any_los else np.zeros(n, dtype=bool)
+    # Nobody in LoS (most seconds) is nobody in NMAC too where the NMAC zone lies within the LoS zone.
+    any_nmac = any_los or cfg.h_nmac_m > cfg.h_pz_m
+    in_nmac = nmac.any(axis=1) if any_nmac else np.zeros(n, dtype=bool)
     # A pair in LoS is at 0 s from it; the others at their entry time, if any.
     min_tlos_s = _entry_time_s(pairs, cfg.r_pz_m, pairs.vertical_m(alt_m), cfg.h_pz_m, row_min=True)
-    np.minimum(min_tlos_s, 0.0, out=min_tlos_s, where=in_los)
+    if any_los:
+        np.minimum(min_tlos_s, 0.0, out=min_tlos_s, where=in_los)
     in_conflict = min_tlos_s <= cfg.lookahead_s
 
-    speed_reward = cfg.alpha_v * _speed_proximity(np.abs(cas - desired), v_max - cfg.v_min_mps)
+    speed_reward = _speed_proximity(speed_deviation_mps, span_mps)
+    if cfg.alpha_v != 1.0:
+        speed_reward *= cfg.alpha_v
     # Most seconds nobody is in conflict: the conflict terms (and their numpy calls) are skipped then.
     if in_conflict.any():
         # Only intruders in LoS can make the distance penalty nonzero (it is 0 from r_pz_m on); one far
@@ -176,7 +199,7 @@ def reward(
         d_hat = np.minimum(np.maximum((cfg.r_pz_m - min_d_m) / (cfg.r_pz_m - cfg.r_nmac_m), 0.0), 1.0)
         conflict_reward = -cfg.alpha_conflict * t_hat - cfg.alpha_los * d_hat
         speed_reward = np.where(in_conflict, conflict_reward, speed_reward)
-    out = np.where(in_nmac, -cfg.nmac_penalty, speed_reward) if in_nmac.any() else speed_reward
+    out = np.where(in_nmac, -cfg.nmac_penalty, speed_reward) if any_nmac and in_nmac.any() else speed_reward
     return RewardOutput(out, in_conflict, in_los, in_nmac, min_tlos_s)
 
 

@@ -245,18 +245,16 @@ def snapshot(centre_lat_deg: float | None = None, centre_lon_deg: float | None =
     traf = bs.traf
     n = traf.ntraf
     perf = traf.perf
-    # One copy of the per-aircraft floats, one call rather than eight; each field is a contiguous row of it.
+    # One copy of the per-aircraft floats, one call rather than ten; each field is a contiguous row of it.
     floats = np.array((traf.lat[:n], traf.lon[:n], traf.alt[:n], traf.hdg[:n], traf.cas[:n], traf.tas[:n],
-                       perf.vmin[:n], perf.vmax[:n]), dtype=float).reshape(8, n)
+                       perf.vmin[:n], perf.vmax[:n], traf.gseast[:n], traf.gsnorth[:n]), dtype=float).reshape(10, n)
     lat, lon = floats[0], floats[1]
     if centre_lat_deg is None or centre_lon_deg is None:
         centre_lat_deg = float(lat.mean()) if n else 0.0
         centre_lon_deg = float(lon.mean()) if n else 0.0
     east, north = geo.latlon_to_enu(lat, lon, centre_lat_deg, centre_lon_deg)
-    pos = np.empty((n, 2))
-    pos[:, 0], pos[:, 1] = east, north
-    vel = np.empty((n, 2))
-    vel[:, 0], vel[:, 1] = traf.gseast[:n], traf.gsnorth[:n]
+    pos = np.stack((east, north), axis=1)
+    vel = floats[8:10].T.copy()  # (N, 2) C-ordered like pos
     routes = traf.ap.route
     cd = traf.cd
     return Snapshot(
@@ -305,14 +303,19 @@ def set_cas_targets(callsigns: Sequence[str], cas_mps: np.ndarray) -> None:
     """
     bs = _require()
     traf = bs.traf
-    row = {cs: k for k, cs in enumerate(traf.id)}
-    missing = [cs for cs in callsigns if cs not in row]
-    idx = np.fromiter((row[cs] for cs in callsigns if cs in row), dtype=np.int64)
     values = np.array(cas_mps, dtype=float, copy=True).reshape(-1)
-    if missing:
-        values = values[[cs in row for cs in callsigns]]
+    ids = traf.id
+    if len(ids) == len(callsigns) and tuple(ids) == tuple(callsigns):
+        # The usual case (the rows of the last snapshot, less what it removed): no lookup per callsign.
+        idx, missing = slice(None, len(ids)), []
+    else:
+        row = {cs: k for k, cs in enumerate(ids)}
+        missing = [cs for cs in callsigns if cs not in row]
+        idx = np.fromiter((row[cs] for cs in callsigns if cs in row), dtype=np.int64)
+        if missing:
+            values = values[[cs in row for cs in callsigns]]
     values = _outside_mach_band(values, bs)
-    if idx.size:
+    if len(values):
         traf.selspd[idx] = values
         # As SPD does: a manual speed overrides the route's speed constraints.
         traf.swvnavspd[idx] = False
