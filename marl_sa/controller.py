@@ -281,7 +281,8 @@ class Controller:
         if actions.size and (actions.min() < 0 or actions.max() > 2):
             raise ValueError("actions must be 0 (decrease), 1 (hold) or 2 (increase)")
         target = tick.cas_mps + (actions - HOLD) * self.cfg.step_mps
-        return np.clip(target, np.maximum(tick.vmin_mps, 0.0), tick.vmax_mps)
+        # minimum(maximum()) is np.clip without its dispatch, which costs more than the arithmetic here
+        return np.minimum(np.maximum(target, np.maximum(tick.vmin_mps, 0.0)), tick.vmax_mps)
 
     def summary(self) -> dict:
         """The episode metrics so far (one row: nmacs, los_time_s, speed_adherence, density, ...)."""

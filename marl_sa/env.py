@@ -191,8 +191,13 @@ class SeparationEnv(ParallelEnv):
         first, last = self._advance()
         truncate = bool(last.time_s >= self._limit_s)
         removed = first.removed if last is first else {**first.removed, **last.removed}
-        rewards = np.fromiter((first.rewards.get(a, 0.0) for a in acting), dtype=np.float64, count=len(acting))
-        terminated = np.fromiter((a in removed for a in acting), dtype=bool, count=len(acting))
+        n = len(acting)
+        if first.callsigns == acting and not first.removed:  # most seconds: the same aircraft, in the same rows
+            rewards = np.fromiter(first.rewards.values(), dtype=np.float64, count=n)
+        else:
+            rewards = np.fromiter((first.rewards.get(a, 0.0) for a in acting), dtype=np.float64, count=n)
+        terminated = (np.fromiter((a in removed for a in acting), dtype=bool, count=n) if removed
+                      else np.zeros(n, dtype=bool))
         truncated = ~terminated & truncate
         if truncate:
             # The time limit ends the episode: what still flies leaves the sky, and the tick keeps the

@@ -7,6 +7,7 @@ Aircraft are identified by callsign: BlueSky's indices shift whenever an aircraf
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -101,6 +102,12 @@ def separation_masks(
     return _masks(d_m, dz_m, r_pz_m, r_nmac_m, h_pz_m, h_nmac_m)
 
 
+@functools.lru_cache(maxsize=64)
+def _no_pairs(n: int) -> np.ndarray:
+    """(n, n) all False, read-only: the masks of a second without any pair in LoS."""
+    return _read_only(np.zeros((n, n), dtype=bool))
+
+
 def _read_only(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
@@ -146,8 +153,14 @@ class PairGeometry:
         key = (r_pz_m, r_nmac_m, h_pz_m, h_nmac_m, alt_m is not None)
         masks = self._masks.get(key)
         if masks is None:
-            los, nmac = _masks(self.d_m, self.vertical_m(alt_m), r_pz_m, r_nmac_m, h_pz_m, h_nmac_m)
-            masks = self._masks[key] = (_read_only(los), _read_only(nmac))
+            if r_nmac_m <= r_pz_m and np.count_nonzero(self.d_m <= r_pz_m) == self.n:
+                # Only the diagonal is within r_pz_m horizontally: no pair is in LoS or NMAC (most seconds of a
+                # sector), and both masks are the shared all-False one.
+                masks = (_no_pairs(self.n),) * 2
+            else:
+                los, nmac = _masks(self.d_m, self.vertical_m(alt_m), r_pz_m, r_nmac_m, h_pz_m, h_nmac_m)
+                masks = (_read_only(los), _read_only(nmac))
+            self._masks[key] = masks
         return masks
 
     def subset(self, keep) -> PairGeometry:

@@ -253,9 +253,12 @@ def snapshot(centre_lat_deg: float | None = None, centre_lon_deg: float | None =
         centre_lat_deg = float(lat.mean()) if n else 0.0
         centre_lon_deg = float(lon.mean()) if n else 0.0
     east, north = geo.latlon_to_enu(lat, lon, centre_lat_deg, centre_lon_deg)
-    pos = np.stack((east, north), axis=1)
+    pos = np.empty((n, 2))  # np.stack costs several times these two copies at a few aircraft
+    pos[:, 0], pos[:, 1] = east, north
     vel = floats[8:10].T.copy()  # (N, 2) C-ordered like pos
-    routes = traf.ap.route
+    # Route progress in one pass over BlueSky's route objects: (2, N) active waypoint, waypoint count.
+    wp = np.fromiter((v for r in traf.ap.route for v in (r.iactwp, r.nwp)), dtype=np.int64, count=2 * n)
+    wp = wp.reshape(n, 2).T
     cd = traf.cd
     return Snapshot(
         time_s=float(bs.sim.simt),
@@ -272,8 +275,8 @@ def snapshot(centre_lat_deg: float | None = None, centre_lon_deg: float | None =
         vmin_mps=floats[6],
         vmax_mps=floats[7],
         lnav=np.array(traf.swlnav[:n], dtype=bool),
-        active_wp=np.fromiter((r.iactwp for r in routes), dtype=np.int64, count=n),
-        n_wp=np.fromiter((r.nwp for r in routes), dtype=np.int64, count=n),
+        active_wp=wp[0],
+        n_wp=wp[1],
         conf_pairs=_pairs(cd.confpairs) if n and len(cd.confpairs) else (),
         los_pairs=_pairs(cd.lospairs) if n and len(cd.lospairs) else (),
         centre_lat_deg=float(centre_lat_deg),
@@ -330,9 +333,7 @@ def _outside_mach_band(cas_mps: np.ndarray, bs) -> np.ndarray:
     hovering rotorcraft advised to 0.5 m/s would be sent to Mach 0.5. Targets in that band go to the
     nearer of hover (0) and the threshold: at most 1 m/s (2 kt) off, against 5 kt advisory steps.
     """
-    from bluesky.tools import aero
-
-    low, high = 0.1, float(aero.casmach_thr)
+    low, high = 0.1, float(bs.tools.aero.casmach_thr)
     band = (cas_mps > low) & (cas_mps < high)
     if band.any():
         cas_mps[band] = np.where(cas_mps[band] < 0.5 * high, 0.0, high)

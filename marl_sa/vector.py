@@ -13,6 +13,7 @@ environment has already moved on to a new episode, its last observation comes ba
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import select
 import time
 import traceback
@@ -23,6 +24,13 @@ import numpy as np
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, EnvConfig
 
 POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
+# Before blocking on a pipe, a process polls it without blocking, yielding its core between polls, for up
+# to this long. A lockstep step waits twice (worker for actions, parent for the batch), each wait a little
+# shorter than a step: blocking would put the process to sleep and make the writer wake it, and on a
+# virtual machine each such sleep and wake-up costs tens of microseconds of both sides' CPU (about 100 us
+# of a 1 ms step here). Yielding keeps the core for whoever has work; past the spin a process blocks as
+# before, so a worker idle for a PPO update does not burn its core.
+SPIN_S = 0.005
 
 
 class WorkerError(RuntimeError):
@@ -84,14 +92,29 @@ def _unpack(pack) -> tuple:
             np.frombuffer(intr, np.float32).reshape(n, k, INTRUDER_DIM), np.frombuffer(mask, bool).reshape(n, k))
 
 
+def _spin_until_readable(poller, spin_s: float = SPIN_S) -> bool:
+    """Poll without blocking, yielding the core in between, until readable (True) or spin_s is over."""
+    if poller.poll(0):
+        return True
+    deadline = time.perf_counter() + spin_s
+    while time.perf_counter() < deadline:
+        os.sched_yield()
+        if poller.poll(0):
+            return True
+    return False
+
+
 def _worker(conn, config: EnvConfig, seed: int, workdir) -> None:
     # Imported here: the parent needs no BlueSky, each child has its own.
     from marl_sa.env import SeparationEnv
 
     try:
         env = SeparationEnv(config, seed=seed, workdir=workdir)
+        poller = select.poll()
+        poller.register(conn.fileno(), select.POLLIN)
         episode = 0
         while True:
+            _spin_until_readable(poller)  # then recv blocks; a parent that dies closes the pipe: EOFError
             cmd, arg = conn.recv()
             if cmd == "reset":
                 env.reset(seed=arg)
@@ -160,7 +183,7 @@ class VectorEnv:
     def _recv(self, k: int, timeout_s: float):
         conn, proc, poller = self._conns[k], self._procs[k], self._pollers[k]
         deadline = time.monotonic() + timeout_s
-        while not poller.poll(POLL_S * 1000.0):
+        while not (_spin_until_readable(poller) or poller.poll(POLL_S * 1000.0)):
             if not proc.is_alive():
                 raise WorkerError(f"environment worker {k} (pid {proc.pid}) died with exit code "
                                   f"{proc.exitcode}; its episode is lost, close() and start again")
