@@ -24,12 +24,12 @@ import numpy as np
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, EnvConfig
 
 POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
-# Before blocking on a pipe, a process polls it without blocking, yielding its core between polls, for up
-# to this long. A lockstep step waits twice (worker for actions, parent for the batch), each wait a little
-# shorter than a step: blocking would put the process to sleep and make the writer wake it, and on a
-# virtual machine each such sleep and wake-up costs tens of microseconds of both sides' CPU (about 100 us
-# of a 1 ms step here). Yielding keeps the core for whoever has work; past the spin a process blocks as
-# before, so a worker idle for a PPO update does not burn its core.
+# Before blocking on its pipe, a worker polls it without blocking, yielding its core between polls, for up
+# to this long. A worker that blocks is put to sleep and the parent's write must wake it: on a virtual
+# machine that costs tens of microseconds of both sides' CPU per step. A polling worker sees the actions at
+# once and costs nothing when others need the core (it yields); past the spin it blocks as before, so a
+# worker idle through a PPO update does not burn its core. The parent blocks: it polling too was measured
+# slower whenever the workers fill the cores, as they do in training (python -m marl_sa.bench env).
 SPIN_S = 0.005
 
 
@@ -92,19 +92,14 @@ def _unpack(pack) -> tuple:
             np.frombuffer(intr, np.float32).reshape(n, k, INTRUDER_DIM), np.frombuffer(mask, bool).reshape(n, k))
 
 
-def _spin_until_readable(poller, spin_s: float = SPIN_S) -> bool:
-    """Poll without blocking, yielding the core in between, until readable (True) or spin_s is over."""
-    if poller.poll(0):
-        return True
+def _spin_until_readable(poller, spin_s: float) -> None:
+    """Poll without blocking, yielding the core in between, until readable or spin_s is over."""
     deadline = time.perf_counter() + spin_s
-    while time.perf_counter() < deadline:
+    while not poller.poll(0) and time.perf_counter() < deadline:
         os.sched_yield()
-        if poller.poll(0):
-            return True
-    return False
 
 
-def _worker(conn, config: EnvConfig, seed: int, workdir) -> None:
+def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S) -> None:
     # Imported here: the parent needs no BlueSky, each child has its own.
     from marl_sa.env import SeparationEnv
 
@@ -114,7 +109,7 @@ def _worker(conn, config: EnvConfig, seed: int, workdir) -> None:
         poller.register(conn.fileno(), select.POLLIN)
         episode = 0
         while True:
-            _spin_until_readable(poller)  # then recv blocks; a parent that dies closes the pipe: EOFError
+            _spin_until_readable(poller, spin_s)  # then recv blocks; a parent that dies closes the pipe: EOFError
             cmd, arg = conn.recv()
             if cmd == "reset":
                 env.reset(seed=arg)
@@ -147,10 +142,13 @@ def _worker(conn, config: EnvConfig, seed: int, workdir) -> None:
 
 
 class VectorEnv:
-    """``n_envs`` SeparationEnv workers; ``reset()`` then ``step(actions)`` with one action per row."""
+    """``n_envs`` SeparationEnv workers; ``reset()`` then ``step(actions)`` with one action per row.
+
+    ``spin_s``: how long an idle worker polls for its next command before it blocks (0: block at once, for a
+    machine where a polling process is unwelcome even when it yields)."""
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
-                 step_timeout_s: float = 300.0):
+                 step_timeout_s: float = 300.0, spin_s: float = SPIN_S):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.n_envs = n_envs
@@ -162,7 +160,7 @@ class VectorEnv:
         self._conns, self._procs = [], []
         for k in range(n_envs):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, self.config, self.seeds[k], workdir),
+            proc = ctx.Process(target=_worker, args=(child, self.config, self.seeds[k], workdir, spin_s),
                                name=f"marl-sa-env-{k}", daemon=True)
             proc.start()
             child.close()
@@ -183,7 +181,7 @@ class VectorEnv:
     def _recv(self, k: int, timeout_s: float):
         conn, proc, poller = self._conns[k], self._procs[k], self._pollers[k]
         deadline = time.monotonic() + timeout_s
-        while not (_spin_until_readable(poller) or poller.poll(POLL_S * 1000.0)):
+        while not poller.poll(POLL_S * 1000.0):
             if not proc.is_alive():
                 raise WorkerError(f"environment worker {k} (pid {proc.pid}) died with exit code "
                                   f"{proc.exitcode}; its episode is lost, close() and start again")

@@ -303,3 +303,23 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path, workdir):
         assert_gone(set(workers) | inside, zombies_ok=True)
     finally:
         parent.kill()
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_idle_workers_block_after_their_spin(workdir):
+    """Workers poll for the next command for SPIN_S only: through a pause of the parent (a PPO update) they
+    sleep, so a second of waiting costs them next to no CPU."""
+    vec = VectorEnv(2, seed=3, workdir=workdir)
+    try:
+        batch = vec.reset()
+        vec.step(np.ones(len(batch.callsigns), np.int64))
+        before = [_cpu_s(pid) for pid in vec.pids]
+        time.sleep(1.5)
+        spent = [_cpu_s(pid) - b for pid, b in zip(vec.pids, before, strict=True)]
+    finally:
+        vec.close()
+    assert max(spent) < 0.2, spent
