@@ -37,8 +37,9 @@ DT 1 (tests/test_fastsim.py flies both side by side):
 
 The per-second logic is the controller's (`Controller.update`): desired CAS = the CAS of the first tick,
 deadline = first-seen time + route length left / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival
-and deadline, and the reward, features and LoS/NMAC events from the shared functions `reward.reward`,
-`features.observe_within` and `metrics.separation_masks`, each called once per second for all environments:
+and deadline, and the reward, features and LoS/NMAC events from the shared kernels the controller uses
+(`metrics.pairwise` once, then `PairGeometry.separation_masks`, `reward.reward_of`, `features.observe_pairs`;
+`features.observe_within` where no geometry is at hand), each called once per second for all environments:
 the aircraft of environment e go in at altitude + e x `LAYER_M`, so no pair across environments is
 vertically close and each call computes every environment's own pairs, bit for bit as a call per environment
 would. The episode metrics are `metrics.EpisodeMetrics`'s sums kept as arrays. ``reference=True`` runs the
@@ -57,7 +58,7 @@ import numpy as np
 from marl_sa import airspace, features, geo, metrics
 from marl_sa.controller import Controller
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, SPAWN_CLEARANCE_M, EnvConfig, check_plan
-from marl_sa.reward import reward
+from marl_sa.reward import reward_of
 from marl_sa.sim import Snapshot
 from marl_sa.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
 from marl_sa.vector import Batch, VecStep, WorkerError
@@ -78,6 +79,7 @@ MACH_BAND = (0.1, 2.0)  # vcasormach2tas: a speed strictly inside reads as Mach 
 # OpenAP rotorcraft EC35 as BlueSky's perfoap.py uses it (resources/performance/OpenAP/rotor/aircraft.json).
 EC35_VMIN_MPS = -20.0
 EC35_VMAX_MPS = 71.95
+_SPEED_SPAN_MPS = np.float64(EC35_VMAX_MPS)  # the reward's v_max, as an array scalar like reward()'s
 EC35_AXMAX_MPS2 = 3.5  # perfoap.calc_axmax: axmax_rotor
 
 DT_S = 1.0
@@ -262,6 +264,9 @@ class FastVectorEnv:
         self._reward = f8()
         self._removed = b1()
         self._rows: np.ndarray | None = None  # flat slot of each batch row; None until reset()
+        # (flat slots, their PairGeometry) of the last tick of every environment, less what it removed: the
+        # batch that follows observes these aircraft at these positions and reuses the geometry.
+        self._geometry: tuple[np.ndarray, metrics.PairGeometry] | None = None
         self._closed = False
         self.removals: list[tuple[int, str, str, float]] = []
         self._all = np.arange(n_envs)
@@ -393,6 +398,7 @@ class FastVectorEnv:
         self._slot_by_cs[k] = {}
         self._ticks[k] = self._ref_snap[k] = None
         self._ref_removed[k] = {}
+        self._geometry = None
 
     def _load_plan(self, k: int, plan: airspace.EpisodePlan) -> None:
         if len(plan.flights) > self.n_slots:
@@ -523,6 +529,7 @@ class FastVectorEnv:
     def _tick(self, sub, envs: np.ndarray, with_reward: bool) -> None:
         """Controller.update for the environments ``envs`` (= ``sub``): metrics, reward, removals."""
         n_s = self.n_slots
+        self._geometry = None
         act = self._active[sub]
         new = act & ~self._seen[sub]
         if new.any():
@@ -540,8 +547,10 @@ class FastVectorEnv:
         self._pos[flat] = pos
         alt = self._alt_layer.ravel()[flat]
 
+        # The geometry once for metrics, reward and the next batch's features, as the controller shares it.
+        pairs = metrics.pairwise(pos, self._vel[flat], alt)
         # EpisodeMetrics.update, summed per environment.
-        los, nmac = metrics.separation_masks(pos, alt, *self._m_radii)
+        los, nmac = pairs.separation_masks(*self._m_radii, alt)
         n = act.sum(axis=1)
         self._m_aircraft_s[sub] += n
         self._m_density[sub] = np.maximum(self._m_density[sub], n)
@@ -556,7 +565,9 @@ class FastVectorEnv:
 
         cfg = self.config.controller
         if with_reward:
-            terms = reward(pos, self._vel[flat], cas, desired, EC35_VMAX_MPS, cfg.reward, alt_m=alt)
+            rc = cfg.reward
+            r_los, r_nmac = pairs.separation_masks(rc.r_pz_m, rc.r_nmac_m, rc.h_pz_m, rc.h_nmac_m, alt)
+            terms = reward_of(pairs, np.abs(cas - desired), _SPEED_SPAN_MPS - rc.v_min_mps, rc, alt, r_los, r_nmac)
             self._reward.ravel()[flat] = terms.reward
 
         cause = np.zeros(flat.size, np.int8)  # written in reverse precedence, so that the first cause wins
@@ -579,6 +590,8 @@ class FastVectorEnv:
                 self.removals.append((k, self._cs[flat[r]], _CAUSES[code - 1], float(self._time[k])))
             self._active.ravel()[flat[gone]] = False
             self._removed.ravel()[flat[gone]] = True
+        if envs.size == self.n_envs:
+            self._geometry = (np.delete(flat, gone), pairs.subset(cause == 0)) if gone.size else (flat, pairs)
 
     def _first_seen(self, sub, new: np.ndarray) -> None:
         """The controller's record of an aircraft: desired CAS = CAS now; the deadline from the route left."""
@@ -669,6 +682,14 @@ class FastVectorEnv:
         if self.reference:
             return (flat, *self._observe_reference(flat, envs))
         ccfg = self.config.controller
+        if self._geometry is not None and np.array_equal(self._geometry[0], flat):
+            cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
+            obs = features.observe_pairs(
+                self._geometry[1], self._hdg.ravel()[flat], features.ownship_columns(cas, cas - desired),
+                ccfg.max_range_m, ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt_layer.ravel()[flat],
+                max_vertical_m=self._max_vertical_m,
+            )
+            return flat, obs.ownship, obs.intruders, obs.mask
         obs = features.observe_within(
             self._pos[flat], self._vel[flat], self._hdg.ravel()[flat], self._cas.ravel()[flat],
             self._desired.ravel()[flat], ccfg.max_range_m, ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m,

@@ -104,24 +104,23 @@ def _pair_features(
         # Coincident aircraft have no bearing; taking the ownship's heading as the radial axis keeps every
         # column finite and puts the intruder dead ahead.
         e = np.where(apart, rel[:2] / np.where(apart, d_m, 1.0), cos_sin_phi)
-    v = rel[2:]  # (dvx, dvy)
 
-    # Feature-major: each column is one contiguous write, about twice as fast as strided ones. Each pair
-    # of products is one call on stacked operands; at a few aircraft the calls, not the flops, cost.
+    # Feature-major: each column is one contiguous write. At a few aircraft the calls, not the flops, cost,
+    # so every product of the radial unit vector (ex, ey) with (sin phi, cos phi, dvx, dvy) is one call, and
+    # the four projections are two: one of sums, one of differences, on strided rows of the products.
     cols = np.empty((N_INTRUDER_FEATURES,) + d_m.shape, dtype=dtype)
     np.subtract(d_m, r_nmac_m, out=cols[COL_D_NMAC_M])
     np.subtract(d_m, r_pz_m, out=cols[COL_D_PZ_M])
-    # The radial unit vector in the ownship's frame (x ahead, y to the left) is (cos theta, sin theta):
-    # no arctan2 and no discontinuity.
-    p = e[::-1] * cos_sin_phi  # (ey cos, ex sin)
-    np.subtract(p[0], p[1], out=cols[COL_SIN_BEARING])
-    p = e * cos_sin_phi  # (ex cos, ey sin)
-    np.add(p[0], p[1], out=cols[COL_COS_BEARING])
     np.less_equal(d_m, r_pz_m, out=cols[COL_LOS])
-    p = v * e  # (dvx ex, dvy ey)
-    np.add(p[0], p[1], out=cols[COL_V_RADIAL_MPS])
-    p = v[::-1] * e  # (dvy ex, dvx ey): the tangential axis is (-ey, ex)
-    np.subtract(p[0], p[1], out=cols[COL_V_TANGENTIAL_MPS])
+    q = np.concatenate((cos_sin_phi[::-1], rel[2:]))  # (4, ...): sin phi, cos phi, dvx, dvy
+    prod = (e[:, None] * q[None]).reshape((8,) + d_m.shape)  # row 4 i + k: e_i q_k
+    # The radial unit vector in the ownship's frame (x ahead, y to the left) is (cos theta, sin theta), no
+    # arctan2 and no discontinuity; the tangential axis is (-ey, ex):
+    #   sin theta = ey cos - ex sin  (rows 5 - 0)     v_tangential = ex dvy - ey dvx  (rows 3 - 6)
+    #   cos theta = ex cos + ey sin  (rows 1 + 4)     v_radial     = ex dvx + ey dvy  (rows 2 + 7)
+    assert COL_V_TANGENTIAL_MPS - COL_SIN_BEARING == 4 and COL_V_RADIAL_MPS - COL_COS_BEARING == 2
+    np.subtract(prod[5:2:-2], prod[0:7:6], out=cols[COL_SIN_BEARING:COL_V_TANGENTIAL_MPS + 1:4])
+    np.add(prod[1:3], prod[4:8:3], out=cols[COL_COS_BEARING:COL_V_RADIAL_MPS + 1:2])
     return cols
 
 
@@ -149,8 +148,8 @@ def _features_of_pairs(
     state = np.concatenate((pos, vel), axis=1).T  # (4, N): x, y, vx, vy
     rel = state[:, other] - state[:, own]
     sq = rel[:2] * rel[:2]
-    return _pair_features(rel, np.sqrt(sq[0] + sq[1]), _cos_sin_heading(heading_deg)[:, own], r_pz_m, r_nmac_m,
-                          dtype)
+    cos_sin = _cos_sin_heading(heading_deg)[:, np.broadcast_to(own, rel.shape[1:])]  # per pair, like rel
+    return _pair_features(rel, np.sqrt(sq[0] + sq[1]), cos_sin, r_pz_m, r_nmac_m, dtype)
 
 
 def observe(
@@ -285,8 +284,8 @@ def observe_pairs(
                                                 pairs)
     # The pairs' own entries: the same subtractions and square root, so the same bits.
     rel = pairs.rel.reshape(pairs.rel.shape[0], -1).take(pair_flat, axis=1)
-    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), _cos_sin_heading(heading_deg).take(rows, axis=1),
-                            r_pz_m, r_nmac_m, np.float32)  # (7, M)
+    cos_sin = _cos_sin_heading(heading_deg).take(rows, axis=1)
+    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), cos_sin, r_pz_m, r_nmac_m, np.float32)  # (7, M)
     return _padded(ownship, values, candidates, pair_flat, rows, cols, n)
 
 
