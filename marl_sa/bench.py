@@ -14,7 +14,8 @@ Every process is started first; then the measurements take turns in rounds of ``
 neighbours alike. A rate is the median over the rounds; a ratio is the median of the rounds' own ratios,
 and is compared with the targets of issue 4. Wall-clock rates are what a run gets; on a machine that others
 load they are noisy, so the CPU time that our processes spent (parent and workers) is reported beside them:
-its ratios measure the environment's overhead whatever the load (but not the time a lockstep step waits).
+its ratios measure the environment's overhead whatever the load (but not the time a lockstep step waits;
+and a vector worker's CPU time includes its polling between steps, see ``vector.SPIN_S``).
 ``--profile`` adds where the single environment's time per step goes.
 """
 
