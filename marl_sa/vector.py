@@ -28,8 +28,9 @@ POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
 # to this long. A worker that blocks is put to sleep and the parent's write must wake it: on a virtual
 # machine that costs tens of microseconds of both sides' CPU per step. A polling worker sees the actions at
 # once and costs nothing when others need the core (it yields); past the spin it blocks as before, so a
-# worker idle through a PPO update does not burn its core. The parent blocks: it polling too was measured
-# slower whenever the workers fill the cores, as they do in training (python -m marl_sa.bench env).
+# worker idle through a PPO update does not burn its core. The parent polls the same way only while a core
+# is left over for it (fewer workers than cores): where the workers fill the cores, as in training, its
+# polling took their time and was measured slower (python -m marl_sa.bench env).
 SPIN_S = 0.005
 
 
@@ -144,8 +145,8 @@ def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S)
 class VectorEnv:
     """``n_envs`` SeparationEnv workers; ``reset()`` then ``step(actions)`` with one action per row.
 
-    ``spin_s``: how long an idle worker polls for its next command before it blocks (0: block at once, for a
-    machine where a polling process is unwelcome even when it yields)."""
+    ``spin_s``: how long an idle worker (and, with fewer workers than cores, the waiting parent) polls before it
+    blocks (0: block at once, for a machine where a polling process is unwelcome even when it yields)."""
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
                  step_timeout_s: float = 300.0, spin_s: float = SPIN_S):
@@ -154,6 +155,7 @@ class VectorEnv:
         self.n_envs = n_envs
         self.config = config or EnvConfig()
         self.step_timeout_s = step_timeout_s
+        self._parent_spin_s = spin_s if n_envs < len(os.sched_getaffinity(0)) else 0.0  # a core to spare
         seeds = np.random.SeedSequence(seed).generate_state(n_envs)  # one stream per worker
         self.seeds = [int(s) for s in seeds]
         ctx = mp.get_context("spawn")  # no fork of a parent with torch threads
@@ -181,6 +183,8 @@ class VectorEnv:
     def _recv(self, k: int, timeout_s: float):
         conn, proc, poller = self._conns[k], self._procs[k], self._pollers[k]
         deadline = time.monotonic() + timeout_s
+        if self._parent_spin_s:
+            _spin_until_readable(poller, self._parent_spin_s)
         while not poller.poll(POLL_S * 1000.0):
             if not proc.is_alive():
                 raise WorkerError(f"environment worker {k} (pid {proc.pid}) died with exit code "
