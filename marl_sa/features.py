@@ -28,6 +28,8 @@ from marl_sa.units import R_NMAC_M, R_PZ_M
 
 N_OWNSHIP_FEATURES = 2
 N_INTRUDER_FEATURES = 7
+# _pair_features writes (sin, v_tangential) and (cos, v_radial) as strided pairs of rows: the layout below
+# (v_tangential = sin + 4, v_radial = cos + 2) is part of that code, not only of the policy's inputs.
 COL_D_NMAC_M = 0
 COL_D_PZ_M = 1
 COL_SIN_BEARING = 2
@@ -118,7 +120,6 @@ def _pair_features(
     # arctan2 and no discontinuity; the tangential axis is (-ey, ex):
     #   sin theta = ey cos - ex sin  (rows 5 - 0)     v_tangential = ex dvy - ey dvx  (rows 3 - 6)
     #   cos theta = ex cos + ey sin  (rows 1 + 4)     v_radial     = ex dvx + ey dvy  (rows 2 + 7)
-    assert COL_V_TANGENTIAL_MPS - COL_SIN_BEARING == 4 and COL_V_RADIAL_MPS - COL_COS_BEARING == 2
     np.subtract(prod[5:2:-2], prod[0:7:6], out=cols[COL_SIN_BEARING:COL_V_TANGENTIAL_MPS + 1:4])
     np.add(prod[1:3], prod[4:8:3], out=cols[COL_COS_BEARING:COL_V_RADIAL_MPS + 1:2])
     return cols

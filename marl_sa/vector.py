@@ -30,7 +30,7 @@ POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
 # once and costs nothing when others need the core (it yields); past the spin it blocks as before, so a
 # worker idle through a PPO update does not burn its core. The parent polls the same way only while a core
 # is left over for it (fewer workers than cores): where the workers fill the cores, as in training, its
-# polling took their time and was measured slower (python -m marl_sa.bench env).
+# polling took their time and was measured slower (experiments/bench_polling.py measures the workers').
 SPIN_S = 0.005
 
 
