@@ -64,7 +64,7 @@ class Tick:
     intruders: np.ndarray  # (N, K, 7) float32
     mask: np.ndarray  # (N, K) bool, True = real intruder
     cas_mps: np.ndarray  # (N,)
-    desired_cas_mps: np.ndarray  # (N,)
+    desired_cas_mps: np.ndarray  # (N,); may be a read-only view of the controller's record: copy to change it
     vmin_mps: np.ndarray  # (N,)
     vmax_mps: np.ndarray  # (N,)
     removed: dict[str, str]
@@ -85,7 +85,7 @@ class _Rows:
 
     callsigns: tuple[str, ...]
     records: list[_Record]
-    desired_cas_mps: np.ndarray  # (N,)
+    desired_cas_mps: np.ndarray  # (N,), read-only: ticks hand out views of it
     deadline_s: np.ndarray  # (N,), inf while unknown
     first_deadline_s: float  # the smallest of them (NaN ignored): no ETA removal before it
     lnav_seen: np.ndarray  # (N,) bool; the records' own flags are behind until the cache is dropped
