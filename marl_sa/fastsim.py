@@ -554,7 +554,8 @@ class FastVectorEnv:
         n = act.sum(axis=1)
         self._m_aircraft_s[sub] += n
         self._m_density[sub] = np.maximum(self._m_density[sub], n)
-        adherent = np.bincount(env_of, np.abs(cas - desired) <= self._m_tol_mps, minlength=self.n_envs)
+        abs_deviation = np.abs(cas - desired)  # once for the adherence and the reward, as the controller does
+        adherent = np.bincount(env_of, abs_deviation <= self._m_tol_mps, minlength=self.n_envs)
         los_pairs = 0.5 * np.bincount(env_of, los.sum(axis=1), minlength=self.n_envs)
         self._m_adherent_s[sub] += adherent[sub]
         self._m_los_s[sub] += los_pairs[sub]
@@ -567,7 +568,7 @@ class FastVectorEnv:
         if with_reward:
             rc = cfg.reward
             r_los, r_nmac = pairs.separation_masks(rc.r_pz_m, rc.r_nmac_m, rc.h_pz_m, rc.h_nmac_m, alt)
-            terms = reward_of(pairs, np.abs(cas - desired), _SPEED_SPAN_MPS - rc.v_min_mps, rc, alt, r_los, r_nmac)
+            terms = reward_of(pairs, abs_deviation, _SPEED_SPAN_MPS - rc.v_min_mps, rc, alt, r_los, r_nmac)
             self._reward.ravel()[flat] = terms.reward
 
         cause = np.zeros(flat.size, np.int8)  # written in reverse precedence, so that the first cause wins
