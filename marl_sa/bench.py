@@ -6,7 +6,8 @@ removals, so every second simulates the same aircraft), with the environment's s
 
 - raw BlueSky: ``bs.sim.step()`` alone, in one process, and in two processes side by side;
 - the single environment: ``SeparationEnv.step`` (PettingZoo dicts) and ``step_arrays`` (the vector
-  workers' core), every agent holding its speed;
+  workers' core), every agent holding its speed; ``step_arrays`` also in two processes side by side, with
+  nothing exchanged: the ceiling of any two-worker vector env, which runs that step in each worker;
 - ``VectorEnv`` with 1, 2 and 4 workers: steps/s per environment and in total.
 
 Every process is started first; then the measurements take turns in rounds of ``--steps`` steps each
@@ -210,7 +211,7 @@ def run_env_bench(args) -> dict:
     single, pair = _Child(args, workdir), [_Child(args, workdir), _Child(args, workdir)]
     config = EnvConfig(plan=bench_plan(args.aircraft))
     vecs = {n: VectorEnv(n, seed=0, config=config, workdir=workdir) for n in (1, 2, 4)}
-    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "1", "2", "4")
+    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", "1", "2", "4")
     times: dict[str, list[list[float]]] = {k: [] for k in kinds}  # per round: [wall s, CPU s per env]
     try:
         for child in (single, *pair):
@@ -221,11 +222,12 @@ def run_env_bench(args) -> dict:
             for kind in ("raw", "raw_asas", "step_arrays", "step"):
                 single.send(kind, args.steps)
                 times[kind].append(single.take())
-            for child in pair:
-                child.send("raw", args.steps)
-            both = [child.take() for child in pair]
-            # The pair's wall time is its slower one's; its CPU time per process the mean.
-            times["side_by_side"].append([max(w for w, _ in both), float(np.mean([c for _, c in both]))])
+            for kind, child_kind in (("side_by_side", "raw"), ("env_side_by_side", "step_arrays")):
+                for child in pair:
+                    child.send(child_kind, args.steps)
+                both = [child.take() for child in pair]
+                # The pair's wall time is its slower one's; its CPU time per process the mean.
+                times[kind].append([max(w for w, _ in both), float(np.mean([c for _, c in both]))])
             for n, vec in vecs.items():
                 times[str(n)].append(_vector_run(vec, args.steps))
         profile = None
@@ -259,6 +261,8 @@ def report(res: dict) -> str:
         ("raw BlueSky with ASAS ON (for reference)", "raw_asas", 1, "raw", one),
         ("SeparationEnv.step_arrays", "step_arrays", 1, "raw", f"{one} (target >= {TARGET_SINGLE})"),
         ("SeparationEnv.step (PettingZoo dicts)", "step", 1, "raw", f"{one} (target >= {TARGET_SINGLE})"),
+        # Two single envs with no exchange between them: what any 2-worker layout could reach at best.
+        ("SeparationEnv.step_arrays, 2 processes side by side", "env_side_by_side", 2, "side_by_side", pair),
         ("VectorEnv, 1 worker", "1", 1, "raw", one),
         ("VectorEnv, 2 workers", "2", 2, "side_by_side", f"{pair} (target >= {TARGET_TWO_WORKERS})"),
         ("VectorEnv, 4 workers", "4", 4, "side_by_side", pair),

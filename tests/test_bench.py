@@ -1,0 +1,37 @@
+"""`python -m marl_sa.bench env` end to end, in a subprocess with a tiny budget: every row measured."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from marl_sa.bench import max_steps
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_bench_plan_steps_are_bounded():
+    # The first aircraft reaches the end of its chord after this many seconds: the default 300 steps fit,
+    # and the CLI refuses more than that.
+    assert max_steps(4) >= 300
+    res = subprocess.run([sys.executable, "-m", "marl_sa.bench", "env", "--steps", str(max_steps(4) + 1)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "--steps: at most" in res.stderr
+
+
+@pytest.mark.slow
+def test_env_bench_measures_every_row(bluesky_workdir, tmp_path):
+    out = tmp_path / "bench.json"
+    res = subprocess.run([sys.executable, "-m", "marl_sa.bench", "env", "--steps", "20", "--repeats", "1",
+                          "--workdir", str(bluesky_workdir), "--json", str(out)],
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads(out.read_text())
+    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", "1", "2", "4")
+    assert set(data["rates"]) == set(kinds)
+    assert all(rate > 0 for rate in data["rates"].values())
+    table = [line for line in res.stdout.splitlines() if line.startswith("| ")]
+    assert len(table) == 2 + 9  # header, rule, one row per measurement
+    assert "SeparationEnv.step_arrays, 2 processes side by side" in res.stdout
