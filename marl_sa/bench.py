@@ -8,7 +8,8 @@ removals, so every second simulates the same aircraft), with the environment's s
 - the single environment: ``SeparationEnv.step`` (PettingZoo dicts) and ``step_arrays`` (the vector
   workers' core), every agent holding its speed; ``step_arrays`` also in two processes side by side, with
   nothing exchanged: the ceiling of any two-worker vector env, which runs that step in each worker;
-- ``VectorEnv`` with 1, 2 and 4 workers: steps/s per environment and in total.
+- ``VectorEnv`` with 1, 2 and 4 workers, and with 2 environments of which one runs in this process
+  (``in_process=True``): steps/s per environment and in total.
 
 Every process is started first; then the measurements take turns in rounds of ``--steps`` steps each
 (every one starting from a reset to the same traffic), so that other load on a shared machine falls on
@@ -210,8 +211,10 @@ def run_env_bench(args) -> dict:
     t_start = time.perf_counter()
     single, pair = _Child(args, workdir), [_Child(args, workdir), _Child(args, workdir)]
     config = EnvConfig(plan=bench_plan(args.aircraft))
-    vecs = {n: VectorEnv(n, seed=0, config=config, workdir=workdir) for n in (1, 2, 4)}
-    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", "1", "2", "4")
+    vecs = {str(n): VectorEnv(n, seed=0, config=config, workdir=workdir) for n in (1, 2, 4)}
+    # Environment 0 in this process: the bench's own BlueSky, which nothing else here uses.
+    vecs["2_in_process"] = VectorEnv(2, seed=0, config=config, workdir=workdir, in_process=True)
+    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", *vecs)
     times: dict[str, list[list[float]]] = {k: [] for k in kinds}  # per round: [wall s, CPU s per env]
     try:
         for child in (single, *pair):
@@ -228,8 +231,8 @@ def run_env_bench(args) -> dict:
                 both = [child.take() for child in pair]
                 # The pair's wall time is its slower one's; its CPU time per process the mean.
                 times[kind].append([max(w for w, _ in both), float(np.mean([c for _, c in both]))])
-            for n, vec in vecs.items():
-                times[str(n)].append(_vector_run(vec, args.steps))
+            for kind, vec in vecs.items():
+                times[kind].append(_vector_run(vec, args.steps))
         profile = None
         if args.profile:
             single.send("profile", args.steps)
@@ -265,6 +268,8 @@ def report(res: dict) -> str:
         ("SeparationEnv.step_arrays, 2 processes side by side", "env_side_by_side", 2, "side_by_side", pair),
         ("VectorEnv, 1 worker", "1", 1, "raw", one),
         ("VectorEnv, 2 workers", "2", 2, "side_by_side", f"{pair} (target >= {TARGET_TWO_WORKERS})"),
+        ("VectorEnv, 2 envs, env 0 in this process (in_process=True)", "2_in_process", 2, "side_by_side",
+         f"{pair} (target >= {TARGET_TWO_WORKERS})"),
         ("VectorEnv, 4 workers", "4", 4, "side_by_side", pair),
     ]
     c = res["cpu_rates"]

@@ -99,11 +99,13 @@ class SeparationEnv(ParallelEnv):
 
     metadata = {"name": "marl_sa_separation_v0", "render_modes": []}
 
-    def __init__(self, config: EnvConfig | None = None, seed: int | None = None, workdir=None):
+    def __init__(self, config: EnvConfig | None = None, seed: int | None = None, workdir=None, *,
+                 hold: str | None = None):
         self.config = config or EnvConfig()
         # The plugin's controller runs here in-process (self.controller); the plugin itself is not loaded,
-        # or its own timed function would extract and remove a second time.
-        self._sim = sim.Simulation(workdir, plugins=())
+        # or its own timed function would extract and remove a second time. ``hold`` (marl_sa.vector's
+        # in-process environment): this env has the process's BlueSky to itself until close().
+        self._sim = sim.Simulation(workdir, plugins=(), hold=hold)
         self.controller = Controller(self.config.controller)
         self._rng = np.random.default_rng(seed)
         self.max_aircraft = max_aircraft(self.config.case)
@@ -237,7 +239,8 @@ class SeparationEnv(ParallelEnv):
         return first, tick
 
     def close(self):
-        pass  # BlueSky lives as long as the process; a later SeparationEnv in it reuses the simulation
+        # BlueSky lives as long as the process; a later SeparationEnv in it reuses the simulation.
+        self._sim.release()
 
     # --- internals --------------------------------------------------------------------------------------
     def _spawn_due(self) -> None:

@@ -36,6 +36,11 @@ PLUGIN_DIR = Path(__file__).resolve().parent.parent / "plugins"
 DEFAULT_WORKDIR = Path(os.environ.get("MARL_SA_BLUESKY_DIR", Path.cwd() / ".bluesky"))
 
 _bs = None  # the bluesky module once this process initialised or joined it
+# A Simulation made with ``hold=`` has this process's BlueSky to itself until it releases it: no other
+# Simulation may be made meanwhile, and it may only be made where no other one ever was (a process has one
+# simulation, so two users of it would step each other's traffic).
+_holder: str | None = None
+_shared = False  # a Simulation without ``hold`` was made in this process
 _messages: deque = deque(maxlen=1000)  # ECHO replies, captured in detached mode
 
 
@@ -394,8 +399,21 @@ class Simulation:
     """The BlueSky simulation owned by this process: reset, step, read, command."""
 
     def __init__(self, workdir: str | os.PathLike | None = None, *, verbose: bool = False,
-                 plugins: Sequence[str] = ("MARLSA",)):
+                 plugins: Sequence[str] = ("MARLSA",), hold: str | None = None):
+        """``hold``: a name for the user that must have this process's BlueSky to itself (until `release`)."""
+        global _holder, _shared
+        if _holder is not None:
+            raise BlueSkyError(f"this process's BlueSky is held by {_holder}, and a process has one simulation: "
+                               "close that first, or make this one in another process")
+        if hold is not None and _shared:
+            raise BlueSkyError(f"{hold} needs this process's BlueSky to itself, but another simulation was made "
+                               "in this process before (a SeparationEnv?); make it in a fresh process")
         self.bs = init(workdir, verbose=verbose, plugins=plugins)
+        self.hold = hold
+        if hold is None:
+            _shared = True
+        else:
+            _holder = hold
         self.centre_lat_deg = 0.0
         self.centre_lon_deg = 0.0
         self.settings = SimSettings()
@@ -415,6 +433,13 @@ class Simulation:
         take_messages()
         # Without traffic the sim would stay in INIT and not advance time; an empty sector is a valid start.
         bs.sim.op()
+
+    def release(self) -> None:
+        """Give up the hold on this process's BlueSky (if this simulation has it): others may be made again."""
+        global _holder
+        if self.hold is not None and _holder == self.hold:
+            _holder = None
+        self.hold = None
 
     def step(self) -> None:
         """Advance one step (``dt_s``; 1 s by default). Queued stack commands apply first."""

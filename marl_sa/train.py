@@ -17,6 +17,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -227,7 +228,10 @@ def make_vector_env(args: Args, seed: int):
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
 
-        return VectorEnv(args.envs, seed, config)
+        # Environment 0 in this process where the workers would otherwise fill every core: the same batches,
+        # and measured 1.08x the rollout steps/s with 2 envs on 2 cores (1.01x with 8: no gain once the cores
+        # are oversubscribed anyway), experiments/bench_polling.py.
+        return VectorEnv(args.envs, seed, config, in_process=args.envs <= len(os.sched_getaffinity(0)))
     if args.backend == "fast":
         from marl_sa.fastsim import FastVectorEnv
 

@@ -1,4 +1,5 @@
-"""E environments, one worker process each (BlueSky is a process-wide singleton), stepped in lockstep.
+"""E environments, one worker process each (BlueSky is a process-wide singleton), stepped in lockstep;
+optionally the first of them in this process (``in_process``), which has BlueSky to itself meanwhile.
 
 The parent sees one batch for the policy per step: every agent of every environment as one row of padded
 tensors (ownship ``[B, 2]``, intruders ``[B, K, 7]``, mask ``[B, K]``), with the environment, episode and
@@ -100,39 +101,48 @@ def _spin_until_readable(poller, spin_s: float) -> None:
         os.sched_yield()
 
 
+class _Server:
+    """One environment's side of the protocol: what a worker answers, and the in-process environment too."""
+
+    def __init__(self, env, seed: int):
+        self.env, self.seed, self.episode = env, seed, 0
+
+    def handle(self, cmd: str, arg):
+        env = self.env
+        if cmd == "reset":
+            env.reset(seed=arg)
+            return self.episode, _pack(env.tick)
+        if cmd != "step":
+            raise ValueError(f"unknown command {cmd!r}")
+        acting = env.tick.callsigns
+        out = env.step_arrays(np.frombuffer(arg, np.int64))
+        finished = final = None
+        if out.truncate and out.truncated.any():
+            row = {cs: k for k, cs in enumerate(out.tick.callsigns)}
+            final = _pack(out.tick, [row[cs] for cs, t in zip(acting, out.truncated, strict=True) if t])
+        if out.done:
+            finished = dict(out.episode, env_seed=self.seed, episode=self.episode)
+            self.episode += 1
+            env.reset()
+        flags = np.stack([out.terminated, out.truncated]).tobytes()
+        return out.rewards.tobytes(), flags, finished, final, self.episode, _pack(env.tick)
+
+
 def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S) -> None:
     # Imported here: the parent needs no BlueSky, each child has its own.
     from marl_sa.env import SeparationEnv
 
     try:
-        env = SeparationEnv(config, seed=seed, workdir=workdir)
+        server = _Server(SeparationEnv(config, seed=seed, workdir=workdir), seed)
         poller = select.poll()
         poller.register(conn.fileno(), select.POLLIN)
-        episode = 0
         while True:
             _spin_until_readable(poller, spin_s)  # then recv blocks; a parent that dies closes the pipe: EOFError
             cmd, arg = conn.recv()
-            if cmd == "reset":
-                env.reset(seed=arg)
-                conn.send(("ok", (episode, _pack(env.tick))))
-            elif cmd == "step":
-                acting = env.tick.callsigns
-                out = env.step_arrays(np.frombuffer(arg, np.int64))
-                finished = final = None
-                if out.truncate and out.truncated.any():
-                    row = {cs: k for k, cs in enumerate(out.tick.callsigns)}
-                    final = _pack(out.tick, [row[cs] for cs, t in zip(acting, out.truncated, strict=True) if t])
-                if out.done:
-                    finished = dict(out.episode, env_seed=seed, episode=episode)
-                    episode += 1
-                    env.reset()
-                flags = np.stack([out.terminated, out.truncated]).tobytes()
-                conn.send(("ok", (out.rewards.tobytes(), flags, finished, final, episode, _pack(env.tick))))
-            elif cmd == "close":
+            if cmd == "close":
                 conn.send(("ok", None))
                 return
-            else:
-                conn.send(("error", f"unknown command {cmd!r}"))
+            conn.send(("ok", server.handle(cmd, arg)))
     except (EOFError, KeyboardInterrupt):
         return
     except Exception:
@@ -145,42 +155,63 @@ def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S)
 class VectorEnv:
     """``n_envs`` SeparationEnv workers; ``reset()`` then ``step(actions)`` with one action per row.
 
-    ``spin_s``: how long an idle worker (and, with fewer workers than cores, the waiting parent) polls before it
-    blocks (0: block at once, for a machine where a polling process is unwelcome even when it yields)."""
+    ``spin_s``: how long an idle worker (and, with fewer processes than cores, the waiting parent) polls before
+    it blocks (0: block at once, for a machine where a polling process is unwelcome even when it yields).
+
+    ``in_process``: environment 0 runs in this process instead of a worker, stepped while the workers step
+    theirs: one process fewer, which pays where the workers would fill the cores (2 environments on 2 cores:
+    measured 1.34x the steps/s of 2 workers, ``python -m marl_sa.bench env``; 1.08x with the policy in the
+    loop, experiments/bench_polling.py). Its price: this process's BlueSky then belongs to the vector env
+    until close() (no SeparationEnv may be made in it meanwhile, and none may have been made in it before),
+    and environment 0 has no step timeout (a hang in it is a hang of this process). The batches are the
+    same either way."""
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
-                 step_timeout_s: float = 300.0, spin_s: float = SPIN_S):
+                 step_timeout_s: float = 300.0, spin_s: float = SPIN_S, in_process: bool = False):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.n_envs = n_envs
         self.config = config or EnvConfig()
         self.step_timeout_s = step_timeout_s
-        self._parent_spin_s = spin_s if n_envs < len(os.sched_getaffinity(0)) else 0.0  # a core to spare
-        seeds = np.random.SeedSequence(seed).generate_state(n_envs)  # one stream per worker
+        seeds = np.random.SeedSequence(seed).generate_state(n_envs)  # one stream per environment
         self.seeds = [int(s) for s in seeds]
+        self._closed = False
+        self._failed: str | None = None  # after a WorkerError the workers are out of step: refuse to go on
+        self._local: _Server | None = None  # environment 0 when in_process
+        self._pending = None  # the command sent to the in-process environment, run when its answer is taken
+        remote = range(1 if in_process else 0, n_envs)
+        processes = len(remote) + 1  # the workers and this one
+        self._parent_spin_s = spin_s if processes <= len(os.sched_getaffinity(0)) else 0.0  # a core of its own
         ctx = mp.get_context("spawn")  # no fork of a parent with torch threads
-        self._conns, self._procs = [], []
-        for k in range(n_envs):
+        # Indexed by environment; None for the in-process one.
+        self._conns, self._procs, self._pollers = [None] * n_envs, [None] * n_envs, [None] * n_envs
+        for k in remote:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child, self.config, self.seeds[k], workdir, spin_s),
                                name=f"marl-sa-env-{k}", daemon=True)
             proc.start()
             child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
-        # One poll object per pipe, made once: multiprocessing's own wait() builds a selector every call.
-        self._pollers = []
-        for conn in self._conns:
-            poller = select.poll()
-            poller.register(conn.fileno(), select.POLLIN)  # POLLHUP and POLLERR come unasked
-            self._pollers.append(poller)
+            self._conns[k], self._procs[k] = parent, proc
+            # One poll object per pipe, made once: multiprocessing's own wait() builds a selector every call.
+            self._pollers[k] = select.poll()
+            self._pollers[k].register(parent.fileno(), select.POLLIN)  # POLLHUP and POLLERR come unasked
         self._episode = np.zeros(n_envs, dtype=np.int64)
         self._rows: list[int] | None = None  # batch rows per environment; None until reset()
-        self._closed = False
-        self._failed: str | None = None  # after a WorkerError the workers are out of step: refuse to go on
+        if in_process:  # after the workers' start, so that the BlueSky starts overlap
+            from marl_sa.env import SeparationEnv
+
+            try:
+                env = SeparationEnv(self.config, seed=self.seeds[0], workdir=workdir,
+                                    hold="the in-process environment of a VectorEnv")
+            except BaseException:
+                self.close()
+                raise
+            self._local = _Server(env, self.seeds[0])
 
     # --- protocol -----------------------------------------------------------------------------------
     def _recv(self, k: int, timeout_s: float):
+        if self._procs[k] is None:
+            return self._run_local()
         conn, proc, poller = self._conns[k], self._procs[k], self._pollers[k]
         deadline = time.monotonic() + timeout_s
         if self._parent_spin_s:
@@ -201,7 +232,18 @@ class VectorEnv:
             raise WorkerError(f"environment worker {k} failed:\n{payload}")
         return payload
 
+    def _run_local(self):
+        cmd, arg = self._pending
+        self._pending = None
+        try:
+            return self._local.handle(cmd, arg)
+        except Exception as exc:
+            raise WorkerError(f"environment 0 (in this process) failed:\n{traceback.format_exc()}") from exc
+
     def _send(self, k: int, msg) -> None:
+        if self._procs[k] is None:
+            self._pending = msg  # run when its answer is taken: while the workers run theirs
+            return
         try:
             self._conns[k].send(msg)
         except (BrokenPipeError, OSError) as exc:
@@ -286,24 +328,28 @@ class VectorEnv:
         if self._closed:
             return
         self._closed = True
-        for k, conn in enumerate(self._conns):
-            if self._procs[k].is_alive():
+        if self._local is not None:
+            self._local.env.close()  # gives this process's BlueSky back
+        procs = [(conn, proc) for conn, proc in zip(self._conns, self._procs, strict=True) if proc is not None]
+        for conn, proc in procs:
+            if proc.is_alive():
                 try:
                     conn.send(("close", None))
                 except (BrokenPipeError, OSError):
                     pass
         deadline = time.monotonic() + timeout_s
-        for proc in self._procs:
+        for _, proc in procs:
             proc.join(max(0.0, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.kill()
                 proc.join(5.0)
-        for conn in self._conns:
+        for conn, _ in procs:
             conn.close()
 
     @property
     def pids(self) -> list[int]:
-        return [p.pid for p in self._procs]
+        """The workers' process ids (the in-process environment has none)."""
+        return [p.pid for p in self._procs if p is not None]
 
     def __enter__(self):
         return self

@@ -323,3 +323,100 @@ def test_idle_workers_block_after_their_spin(workdir):
     finally:
         vec.close()
     assert max(spent) < 0.2, spent
+
+
+IN_PROCESS_SCRIPT = r'''
+import multiprocessing as mp
+import numpy as np
+from marl_sa.env import EnvConfig, SeparationEnv
+from marl_sa.sim import BlueSkyError
+from marl_sa.vector import VectorEnv, WorkerError
+
+def rule(callsigns, t):
+    return np.array([(int(cs[2:]) + t) % 3 for cs in callsigns], dtype=np.int64)
+
+def refused(make):
+    try:
+        make()
+    except BlueSkyError as exc:
+        return str(exc)
+    return None
+
+if __name__ == "__main__":
+    config = EnvConfig(max_episode_s=ARGS["max_episode_s"])
+    vec = VectorEnv(2, seed=2024, config=config, workdir=ARGS["workdir"], in_process=True)
+    n_pids = len(vec.pids)
+    arrays = {}
+    batch = vec.reset()
+    def record(t, b, out=None):
+        for key in ("ownship", "intruders", "mask", "env_index", "episode"):
+            arrays[f"{t}/{key}"] = getattr(b, key)
+        arrays[f"{t}/callsigns"] = np.array(b.callsigns, dtype="U8")
+        if out is not None:
+            for key in ("rewards", "terminated", "truncated"):
+                arrays[f"{t}/{key}"] = getattr(out, key)
+            arrays[f"{t}/final_callsigns"] = np.array(out.final.callsigns, dtype="U8")
+            arrays[f"{t}/final_ownship"] = out.final.ownship
+            arrays[f"{t}/episodes"] = np.array([e["episode"] for e in out.episodes])
+    record(0, batch)
+    for t in range(ARGS["n_steps"]):
+        out = vec.step(rule(batch.callsigns, t))
+        batch = out.batch
+        record(t + 1, batch, out)
+    while_held = refused(lambda: SeparationEnv(config, seed=0, workdir=ARGS["workdir"]))
+    vec.close()
+    again = VectorEnv(1, seed=5, config=config, workdir=ARGS["workdir"], in_process=True)  # released by close
+    b = again.reset()
+    def boom(actions):
+        raise RuntimeError("boom in the in-process env")
+    again._local.env.step_arrays = boom
+    try:
+        again.step(np.ones(len(b.callsigns), np.int64))
+        failure = None
+    except WorkerError as exc:
+        failure = str(exc)
+    again.close()
+    SeparationEnv(config, seed=0, workdir=ARGS["workdir"])  # this process's BlueSky is now shared
+    after_shared = refused(lambda: VectorEnv(2, seed=1, config=config, workdir=ARGS["workdir"], in_process=True))
+    np.savez(ARGS["out"], **arrays)
+    emit(dict(n_pids=n_pids, while_held=while_held, failure=failure, after_shared=after_shared,
+              children=len(mp.active_children())))
+'''
+
+
+def test_in_process_environment_gives_the_same_batches(tmp_path, workdir):
+    """Environment 0 in the parent (``in_process``) steps the same streams as a worker would: batches,
+    rewards, flags and final rows equal to a workers-only VectorEnv's. The parent's BlueSky is held while it
+    runs (a SeparationEnv is refused), given back by close(), and refused where BlueSky was shared before."""
+    script = tmp_path / "in_process.py"
+    script.write_text(PRELUDE + IN_PROCESS_SCRIPT)
+    args = dict(workdir=str(workdir), n_steps=N_STEPS, max_episode_s=MAX_EPISODE_S, out=str(tmp_path / "in.npz"))
+    proc = subprocess.Popen([sys.executable, str(script), json.dumps(args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    vec = VectorEnv(2, seed=2024, config=EnvConfig(max_episode_s=MAX_EPISODE_S), workdir=workdir)
+    try:
+        batches, steps = run_vector(vec)
+    finally:
+        vec.close()
+    res = collect(proc)
+    ref = np.load(tmp_path / "in.npz")
+    n_episodes = 0
+    for t, batch in enumerate(batches):
+        assert batch.callsigns == ref[f"{t}/callsigns"].tolist(), t
+        for key in ("ownship", "intruders", "mask", "env_index", "episode"):
+            assert np.array_equal(getattr(batch, key), ref[f"{t}/{key}"]), (t, key)
+        if t:
+            out = steps[t - 1]
+            for key in ("rewards", "terminated", "truncated"):
+                assert np.array_equal(getattr(out, key), ref[f"{t}/{key}"]), (t, key)
+            assert out.final.callsigns == ref[f"{t}/final_callsigns"].tolist()
+            assert np.array_equal(out.final.ownship, ref[f"{t}/final_ownship"])
+            assert [e["episode"] for e in out.episodes] == ref[f"{t}/episodes"].tolist()
+            n_episodes += len(out.episodes)
+    assert n_episodes >= 2, "both environments reset within the run"
+    assert res["n_pids"] == 1, "one worker: environment 0 ran in the parent"
+    assert "held by the in-process environment of a VectorEnv" in res["while_held"]
+    assert res["failure"] and "environment 0 (in this process) failed" in res["failure"]
+    assert "boom in the in-process env" in res["failure"] and "Traceback" in res["failure"]
+    assert res["after_shared"] and "another simulation was made in this process" in res["after_shared"]
+    assert res["children"] == 0, "the refused VectorEnv took the workers it had started with it"
