@@ -103,9 +103,7 @@ class SeparationEnv(ParallelEnv):
                  hold: str | None = None):
         self.config = config or EnvConfig()
         # The plugin's controller runs here in-process (self.controller); the plugin itself is not loaded,
-        # or its own timed function would extract and remove a second time. ``hold`` (marl_sa.vector's
-        # in-process environment): this env has the process's BlueSky to itself until close().
-        self._sim = sim.Simulation(workdir, plugins=(), hold=hold)
+        # or its own timed function would extract and remove a second time.
         self.controller = Controller(self.config.controller)
         self._rng = np.random.default_rng(seed)
         self.max_aircraft = max_aircraft(self.config.case)
@@ -125,6 +123,9 @@ class SeparationEnv(ParallelEnv):
             "mask": gymnasium.spaces.MultiBinary(self.max_intruders),
         })
         self._act_space = gymnasium.spaces.Discrete(N_ACTIONS)
+        # Last, so that no error after it can leave a hold taken. ``hold`` (marl_sa.vector's in-process
+        # environment): this env has the process's BlueSky to itself until close().
+        self._sim = sim.Simulation(workdir, plugins=(), hold=hold)
 
     def observation_space(self, agent):
         return self._obs_space  # one object for every agent and call, as PettingZoo requires

@@ -38,9 +38,10 @@ DEFAULT_WORKDIR = Path(os.environ.get("MARL_SA_BLUESKY_DIR", Path.cwd() / ".blue
 _bs = None  # the bluesky module once this process initialised or joined it
 # A Simulation made with ``hold=`` has this process's BlueSky to itself until it releases it: no other
 # Simulation may be made meanwhile, and it may only be made where no other one ever was (a process has one
-# simulation, so two users of it would step each other's traffic).
+# simulation, so two users of it would step each other's traffic). The guard is at Simulation() and
+# attach(); the module functions below serve whoever made the simulation.
 _holder: str | None = None
-_shared = False  # a Simulation without ``hold`` was made in this process
+_shared = False  # a Simulation without ``hold`` was made in this process, or a BlueSky joined (attach)
 _messages: deque = deque(maxlen=1000)  # ECHO replies, captured in detached mode
 
 
@@ -209,10 +210,10 @@ def init(workdir: str | os.PathLike | None = None, *, verbose: bool = False, plu
 
 def attach():
     """Use the BlueSky this process already runs (the plugin inside a GUI or headless node)."""
-    global _bs
+    global _bs, _shared
     import bluesky as bs
 
-    _bs = bs
+    _bs, _shared = bs, True
     return bs
 
 

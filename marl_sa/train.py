@@ -57,8 +57,11 @@ class Args:
     seed: int = 0
     out: str = "runs/transformer-1"
     resume: bool = False
-    backend: str = "bluesky"  # bluesky (the real simulator, one worker process per env) or fast (NumPy)
+    backend: str = "bluesky"  # bluesky (the real simulator, one process per env) or fast (NumPy)
     case: str = "training"  # the airspace trained on
+    # BlueSky backend: environment 0 in the trainer's process (auto: when the environments are no more than the
+    # cores, where it measured faster; no: every environment in a worker, each with a step timeout).
+    env_in_process: str = "auto"
     threads: int = 1  # torch threads: the env workers share the 2 cores; 2 threads spin and lose under load
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
@@ -86,9 +89,12 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--out", default=None, help="run directory (default runs/<policy>-<layers>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
     p.add_argument("--backend", choices=("bluesky", "fast"), default=Args.backend,
-                   help="bluesky: the real simulator, one worker process per env; fast: all envs in one "
+                   help="bluesky: the real simulator, one process per env; fast: all envs in one "
                         "NumPy program validated against BlueSky (marl_sa.fastsim). Evaluation always uses BlueSky")
     p.add_argument("--case", default=Args.case, help="airspace to train on (training, a, b, c)")
+    p.add_argument("--env-in-process", choices=("auto", "yes", "no"), default=Args.env_in_process,
+                   help="bluesky backend: run environment 0 in this process instead of a worker (auto: when "
+                        "--envs is no more than the cores; the batches are the same either way)")
     p.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
@@ -113,6 +119,7 @@ def parse_args(argv=None) -> Args:
     out = ns.out or f"runs/{ns.policy}-{ns.layers}-s{ns.seed}"
     args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
                 seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
+                env_in_process=ns.env_in_process,
                 threads=ns.threads, signed_speed_deviation=ns.signed_speed_deviation,
                 init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
                 alpha_los=ns.alpha_los, ppo=ppo)
@@ -231,7 +238,8 @@ def make_vector_env(args: Args, seed: int):
         # Environment 0 in this process where the workers would otherwise fill every core: the same batches,
         # and measured 1.08x the rollout steps/s with 2 envs on 2 cores (1.01x with 8: no gain once the cores
         # are oversubscribed anyway), experiments/bench_polling.py.
-        return VectorEnv(args.envs, seed, config, in_process=args.envs <= len(os.sched_getaffinity(0)))
+        auto = args.envs <= len(os.sched_getaffinity(0))
+        return VectorEnv(args.envs, seed, config, in_process={"yes": True, "no": False}.get(args.env_in_process, auto))
     if args.backend == "fast":
         from marl_sa.fastsim import FastVectorEnv
 

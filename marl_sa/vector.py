@@ -3,8 +3,8 @@ optionally the first of them in this process (``in_process``), which has BlueSky
 
 The parent sees one batch for the policy per step: every agent of every environment as one row of padded
 tensors (ownship ``[B, 2]``, intruders ``[B, K, 7]``, mask ``[B, K]``), with the environment, episode and
-callsign of each row. A finished environment is reset at once inside its worker, so every step is one
-simulated second of every environment. Worker seeds derive from one seed in the parent.
+callsign of each row. A finished environment is reset at once inside its process, so every step is one
+simulated second of every environment. Seeds per environment derive from one seed in the parent.
 
 Rows that acted get ``rewards``, ``terminated`` and ``truncated`` in the order of the batch they acted on.
 A terminated row needs no next value; a truncated one (the episode's time limit) does, and since its
@@ -153,7 +153,8 @@ def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S)
 
 
 class VectorEnv:
-    """``n_envs`` SeparationEnv workers; ``reset()`` then ``step(actions)`` with one action per row.
+    """``n_envs`` SeparationEnvs, one per worker process; ``reset()`` then ``step(actions)`` with one action per
+    row.
 
     ``spin_s``: how long an idle worker (and, with fewer processes than cores, the waiting parent) polls before
     it blocks (0: block at once, for a machine where a polling process is unwelcome even when it yields).
@@ -263,8 +264,8 @@ class VectorEnv:
         self._check_usable()
         try:
             return self._reset(init_timeout_s)
-        except WorkerError as exc:
-            self._failed = str(exc)
+        except BaseException as exc:  # an interrupt too: some answers may be left unread
+            self._failed = f"{type(exc).__name__}: {exc}"
             raise
 
     def _reset(self, init_timeout_s: float) -> Batch:
@@ -289,8 +290,8 @@ class VectorEnv:
             raise ValueError("actions must be 0 (decrease), 1 (hold) or 2 (increase)")
         try:
             return self._step(actions.astype(np.int64, copy=False))
-        except WorkerError as exc:
-            self._failed = str(exc)
+        except BaseException as exc:  # an interrupt too (in env 0, where this process spends its step): the
+            self._failed = f"{type(exc).__name__}: {exc}"  # workers' answers are left unread, out of step
             raise
 
     def _step(self, actions: np.ndarray) -> VecStep:
@@ -330,25 +331,30 @@ class VectorEnv:
         self._closed = True
         if self._local is not None:
             self._local.env.close()  # gives this process's BlueSky back
-        procs = [(conn, proc) for conn, proc in zip(self._conns, self._procs, strict=True) if proc is not None]
-        for conn, proc in procs:
+        procs = [(k, conn, proc) for k, (conn, proc) in enumerate(zip(self._conns, self._procs, strict=True))
+                 if proc is not None]
+        for k, conn, proc in procs:
             if proc.is_alive():
                 try:
+                    # An answer left unread (after a failure elsewhere) could fill the pipe and keep its worker
+                    # in send(), deaf to "close": read it first.
+                    while self._pollers[k].poll(0):
+                        conn.recv()
                     conn.send(("close", None))
-                except (BrokenPipeError, OSError):
+                except (BrokenPipeError, EOFError, OSError):
                     pass
         deadline = time.monotonic() + timeout_s
-        for _, proc in procs:
+        for _, _, proc in procs:
             proc.join(max(0.0, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.kill()
                 proc.join(5.0)
-        for conn, _ in procs:
+        for _, conn, _ in procs:
             conn.close()
 
     @property
     def pids(self) -> list[int]:
-        """The workers' process ids (the in-process environment has none)."""
+        """The workers' process ids, in environment order (with ``in_process``: of environments 1, 2, ...)."""
         return [p.pid for p in self._procs if p is not None]
 
     def __enter__(self):

@@ -33,7 +33,8 @@ def _rows(path: Path) -> list[dict]:
 
 def test_two_update_smoke_run_writes_every_file(tmp_path):
     out = tmp_path / "run"
-    res = _train(out, "--updates", "2", "--seed", "3")
+    # Its environment in a worker; the other runs here put it in the trainer's process (auto, with 1 env).
+    res = _train(out, "--updates", "2", "--seed", "3", "--env-in-process", "no")
     assert res.returncode == 0, res.stderr[-3000:]
     for name in ("config.json", "metrics.csv", "checkpoint_last.safetensors", "checkpoint_last.json",
                  "policy.safetensors", "policy.json"):
@@ -66,7 +67,7 @@ def test_resume_after_sigkill_loses_at_most_the_update_in_progress(tmp_path):
         else:
             pytest.fail("the run wrote no second update in 180 s")
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # the trainer and its BlueSky worker, mid-update
+        os.killpg(proc.pid, signal.SIGKILL)  # the trainer (and its BlueSky, in-process with 1 env), mid-update
         proc.wait(10)
     done = json.loads((out / "checkpoint_last.json").read_text())["extra"]["update"]
     assert done >= 2

@@ -356,8 +356,9 @@ if __name__ == "__main__":
             for key in ("rewards", "terminated", "truncated"):
                 arrays[f"{t}/{key}"] = getattr(out, key)
             arrays[f"{t}/final_callsigns"] = np.array(out.final.callsigns, dtype="U8")
-            arrays[f"{t}/final_ownship"] = out.final.ownship
-            arrays[f"{t}/episodes"] = np.array([e["episode"] for e in out.episodes])
+            for key in ("ownship", "intruders", "mask", "env_index", "episode"):
+                arrays[f"{t}/final_{key}"] = getattr(out.final, key)
+            arrays[f"{t}/episodes"] = np.array([(e["env"], e["episode"]) for e in out.episodes]).reshape(-1, 2)
     record(0, batch)
     for t in range(ARGS["n_steps"]):
         out = vec.step(rule(batch.callsigns, t))
@@ -375,11 +376,17 @@ if __name__ == "__main__":
         failure = None
     except WorkerError as exc:
         failure = str(exc)
+    try:
+        again.step(np.ones(len(b.callsigns), np.int64))
+        refused_after = None
+    except WorkerError as exc:
+        refused_after = str(exc)
     again.close()
     SeparationEnv(config, seed=0, workdir=ARGS["workdir"])  # this process's BlueSky is now shared
     after_shared = refused(lambda: VectorEnv(2, seed=1, config=config, workdir=ARGS["workdir"], in_process=True))
     np.savez(ARGS["out"], **arrays)
-    emit(dict(n_pids=n_pids, while_held=while_held, failure=failure, after_shared=after_shared,
+    emit(dict(n_pids=n_pids, while_held=while_held, failure=failure, refused_after=refused_after,
+              after_shared=after_shared,
               children=len(mp.active_children())))
 '''
 
@@ -400,7 +407,7 @@ def test_in_process_environment_gives_the_same_batches(tmp_path, workdir):
         vec.close()
     res = collect(proc)
     ref = np.load(tmp_path / "in.npz")
-    n_episodes = 0
+    ended, n_finals = set(), 0
     for t, batch in enumerate(batches):
         assert batch.callsigns == ref[f"{t}/callsigns"].tolist(), t
         for key in ("ownship", "intruders", "mask", "env_index", "episode"):
@@ -410,13 +417,16 @@ def test_in_process_environment_gives_the_same_batches(tmp_path, workdir):
             for key in ("rewards", "terminated", "truncated"):
                 assert np.array_equal(getattr(out, key), ref[f"{t}/{key}"]), (t, key)
             assert out.final.callsigns == ref[f"{t}/final_callsigns"].tolist()
-            assert np.array_equal(out.final.ownship, ref[f"{t}/final_ownship"])
-            assert [e["episode"] for e in out.episodes] == ref[f"{t}/episodes"].tolist()
-            n_episodes += len(out.episodes)
-    assert n_episodes >= 2, "both environments reset within the run"
+            for key in ("ownship", "intruders", "mask", "env_index", "episode"):
+                assert np.array_equal(getattr(out.final, key), ref[f"{t}/final_{key}"]), (t, key)
+            assert [[e["env"], e["episode"]] for e in out.episodes] == ref[f"{t}/episodes"].tolist()
+            ended |= {e["env"] for e in out.episodes}
+            n_finals += len(out.final.callsigns)
+    assert ended == {0, 1} and n_finals >= 2, "both environments truncated and reset within the run"
     assert res["n_pids"] == 1, "one worker: environment 0 ran in the parent"
     assert "held by the in-process environment of a VectorEnv" in res["while_held"]
     assert res["failure"] and "environment 0 (in this process) failed" in res["failure"]
     assert "boom in the in-process env" in res["failure"] and "Traceback" in res["failure"]
+    assert res["refused_after"] and "failed before" in res["refused_after"]
     assert res["after_shared"] and "another simulation was made in this process" in res["after_shared"]
     assert res["children"] == 0, "the refused VectorEnv took the workers it had started with it"
