@@ -12,6 +12,10 @@ of the transitions with 0-3 intruders) goes through `epochs` passes of 128-trans
   intruder list, packed tokens, `[CLS]`-only last layer, foreach Adam and clipping.
 - ppo_update --bucket: the same with `bucket_by_intruders=True` (different sampling semantics: shown for
   its cost only).
+- with `--compile`, then: ppo_update with the encoder layers compiled (`policy.compile_encoder`, the trainer's
+  `--compile`) against ppo_update as it is, in `--rounds` alternating rounds of one epoch over the first
+  `--compile-transitions` transitions, after one compiling round each: the median of the rounds' ratios is
+  what a shared machine's drifting load leaves alone.
 
 Effective GFLOP/s counts the forward + backward (3x forward) FLOPs of the full model on the real tokens
 only (no padding, every query in every layer), the same numerator for every row: it is a rate of
@@ -29,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.policy import PolicyConfig, make_policy
+from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_loss, ppo_update
 from marl_sa.units import R_NMAC_M, R_PZ_M
 
@@ -155,6 +159,10 @@ def main() -> None:
         help="the naive row runs on the first N transitions only (default 20000; its rate is what counts)",
     )
     parser.add_argument("--no-bucket", action="store_true", help="skip the bucket_by_intruders row")
+    parser.add_argument("--compile", action="store_true", help="also compare the compiled encoder (alternating rounds)")
+    parser.add_argument("--rounds", type=int, default=15, help="--compile: alternating rounds (default 15)")
+    parser.add_argument("--compile-transitions", type=int, default=4000,
+                        help="--compile: transitions per round (default 4000)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -227,6 +235,7 @@ def main() -> None:
         ppo_update(fast, optimizer, batch, cfg, torch.Generator().manual_seed(args.seed))
         record(name, start, args.transitions)
 
+    compared = compare_compiled(batch, pcfg, args) if args.compile else None
     base_rate = rows[0][3]
     header = (
         "update",
@@ -263,6 +272,34 @@ def main() -> None:
         f"Load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
         + (" (busy machine: numbers are inflated; with --threads 2 badly so)" if os.getloadavg()[0] > 1.5 else "")
     )
+    if compared is not None:
+        eager, compiled = compared
+        print(f"\ncompiled encoder vs as it is, {args.rounds} alternating rounds of 1 epoch x "
+              f"{args.compile_transitions} transitions: {np.median(compiled):.0f} vs {np.median(eager):.0f} samples/s "
+              f"(medians); ratio {np.median(compiled / eager):.3f} (median of the rounds' ratios)")
+
+
+def compare_compiled(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[np.ndarray, np.ndarray]:
+    """samples/s of ppo_update per round, (as it is, compiled encoder), in alternating rounds."""
+    n = min(args.compile_transitions, batch.ownship.shape[0])
+    sub = batch._replace(**{k: v[:n] for k, v in batch._asdict().items()})
+    cfg = PPOConfig(epochs=1, minibatch_size=args.minibatch)
+    setups = []
+    for compiled in (False, True):
+        torch.manual_seed(args.seed)
+        model = make_policy(pcfg)
+        if compiled:
+            compile_encoder(model)
+        optimizer = make_optimizer(model, cfg)
+        ppo_update(model, optimizer, sub, cfg, torch.Generator())  # compiles (and warms up) before timing
+        setups.append((model, optimizer))
+    rates = np.zeros((args.rounds, 2))
+    for r in range(args.rounds):
+        for j, (model, optimizer) in enumerate(setups):
+            start = time.perf_counter()
+            ppo_update(model, optimizer, sub, cfg, torch.Generator().manual_seed(r))
+            rates[r, j] = n / (time.perf_counter() - start)
+    return rates[:, 0], rates[:, 1]
 
 
 if __name__ == "__main__":

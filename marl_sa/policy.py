@@ -357,6 +357,17 @@ def make_policy(cfg: PolicyConfig) -> ActorCritic:
     raise ValueError(f"unknown policy kind {cfg.kind!r}; expected one of {KINDS}")
 
 
+def compile_encoder(model: ActorCritic) -> ActorCritic:
+    """Compile each encoder layer of a transformer policy with `torch.compile` (TorchInductor fuses its
+    element-wise work into generated C++ loops; that needs a C++ compiler, and the first calls compile for some
+    seconds). The same arithmetic up to rounding; parameters, `state_dict` and checkpoints are unchanged (the
+    layers' `forward` is replaced on the instance). The attention baseline has no encoder layers: unchanged.
+    Shapes vary with the traffic, so the layers are compiled for dynamic shapes."""
+    for layer in getattr(model, "encoder", ()):
+        layer.forward = torch.compile(layer.forward, dynamic=True, fullgraph=True)
+    return model
+
+
 def policy_actions(
     model: ActorCritic,
     ownship_np: np.ndarray,

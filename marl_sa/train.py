@@ -31,7 +31,7 @@ from marl_sa import checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.metrics import ADHERENCE_TOL_MPS
-from marl_sa.policy import PolicyConfig, make_policy
+from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
 
@@ -63,6 +63,7 @@ class Args:
     # cores, where it measured faster; no: every environment in a worker, each with a step timeout).
     env_in_process: str = "auto"
     threads: int = 1  # torch threads: the env workers share the 2 cores; 2 threads spin and lose under load
+    compile: bool = False  # torch.compile the transformer's encoder layers (policy.compile_encoder)
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
     # The reward weights the paper leaves open (alpha_conflict, alpha_los; alpha_v = 1 is implied by its returns).
@@ -96,6 +97,9 @@ def parse_args(argv=None) -> Args:
                    help="bluesky backend: run environment 0 in this process instead of a worker (auto: when "
                         "--envs is no more than the cores; the batches are the same either way)")
     p.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the transformer's encoder layers: a faster PPO update (the same arithmetic "
+                        "up to rounding; needs a C++ compiler; the first update compiles for some seconds)")
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
                         "which hides whether an aircraft is below or above its desired speed")
@@ -120,7 +124,7 @@ def parse_args(argv=None) -> Args:
     args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
                 seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
                 env_in_process=ns.env_in_process,
-                threads=ns.threads, signed_speed_deviation=ns.signed_speed_deviation,
+                threads=ns.threads, compile=ns.compile, signed_speed_deviation=ns.signed_speed_deviation,
                 init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
                 alpha_los=ns.alpha_los, ppo=ppo)
     for name in REWARD_WEIGHTS:
@@ -282,6 +286,8 @@ def train(args: Args) -> Path:
     if args.init_from is not None:
         _init_weights(model, args.init_from)
     optimizer = make_optimizer(model, args.ppo)
+    if args.compile:
+        compile_encoder(model)
     generator = torch.Generator().manual_seed(args.seed)
     start = 0
     ckpt = out / "checkpoint_last"

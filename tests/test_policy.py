@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.policy import KINDS, PolicyConfig, make_policy, policy_actions
+from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy, policy_actions
 
 SMALL = {"d_model": 32, "ffn": 64, "heads": 4, "attn_hidden": 48}
 
@@ -246,3 +246,29 @@ def test_bad_input_shapes_are_rejected():
         model(ownship, intruders, mask.float())
     with pytest.raises(ValueError, match="intruders"):
         model(ownship, intruders[..., :6], mask)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::UserWarning")  # torch's compiler, on itself
+def test_compiled_encoder_gives_the_same_outputs_and_gradients():
+    """`compile_encoder` (the trainer's --compile) changes the speed, not the numbers: logits, values and
+    gradients as the eager model's to rounding, over batches of other shapes (dynamic shapes, no recompile
+    per shape needed), and the same state_dict."""
+    eager, compiled = model_of("transformer", layers=2, **SMALL), model_of("transformer", layers=2, **SMALL)
+    keys = list(compiled.state_dict())
+    compile_encoder(compiled)
+    assert list(compiled.state_dict()) == keys
+    for seed, counts, k_max in ((0, [0, 3, 5, 1], 6), (1, [2, 7, 0, 4, 4, 1, 3], 9), (2, [1, 1, 2], 2)):
+        own, intr, mask = features(counts, k_max, seed=seed)
+        outs = []
+        for model in (eager, compiled):
+            model.zero_grad(set_to_none=True)
+            logits, value = model(own, intr, mask)
+            (logits.square().sum() + value.sum()).backward()
+            outs.append((logits.detach(), value.detach(), [p.grad.clone() for p in model.parameters()]))
+        (l_e, v_e, g_e), (l_c, v_c, g_c) = outs
+        torch.testing.assert_close(l_c, l_e, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(v_c, v_e, rtol=1e-4, atol=1e-5)
+        for a, b in zip(g_c, g_e, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
+    attention = model_of("attention", **SMALL)
+    assert compile_encoder(attention) is attention  # nothing to compile
