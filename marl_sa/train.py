@@ -98,8 +98,9 @@ def parse_args(argv=None) -> Args:
                         "--envs is no more than the cores; the batches are the same either way)")
     p.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
     p.add_argument("--compile", action="store_true",
-                   help="torch.compile the transformer's encoder layers: a faster PPO update (the same arithmetic "
-                        "up to rounding; needs a C++ compiler; the first update compiles for some seconds)")
+                   help="torch.compile the transformer's encoder layers: a faster PPO update at --threads 1 "
+                        "(measured 1.12x; 0.97x at 2 threads), the same arithmetic up to rounding; needs a C++ "
+                        "compiler; the first update compiles for some seconds")
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
                         "which hides whether an aircraft is below or above its desired speed")
