@@ -2,6 +2,7 @@
 
     python experiments/bench_fastsim.py                      # 8 fast envs vs 2 BlueSky workers, 2000 s each
     python experiments/bench_fastsim.py --horizon 4096 --out bench.json
+    python experiments/bench_fastsim.py --skip-bluesky --policy checkpoints/transformer-1/policy.safetensors
 
 Both run the training sector from reset with a uniform random policy in the loop (no network): each
 environment is stepped ``--horizon`` seconds, so both see the same traffic density per env-step (the
@@ -9,7 +10,9 @@ aircraft rows per env-step are printed to show it); the fast backend is also tim
 number of env-steps. Only the step loop is timed (not BlueSky's start or the first reset); the fast runs
 are the best of ``--repeats`` (they take seconds, and a shared machine's load comes and goes). The projection is
 the paper's rollout, 200 updates x 8 envs x 4096 s, at the measured rate: environment only, the policy's
-forward pass is separate.
+forward pass is separate. With ``--policy``, the trainer's own rollout loop (`train.collect`: that policy's
+forward pass, the fast backend's step, the rollout store) also runs for ``--horizon`` steps, and the share
+of its time spent in the backend's step is printed: what a faster backend could still save in training.
 """
 
 from __future__ import annotations
@@ -58,6 +61,39 @@ def run(env, n_steps: int, seed: int) -> dict:
                 rows_per_env_step=rows / env_steps, episodes=episodes)
 
 
+class _TimedSteps:
+    """The env, with the time spent in its step() added up."""
+
+    def __init__(self, env):
+        self.env, self.step_s = env, 0.0
+
+    def step(self, actions):
+        t0 = time.perf_counter()
+        out = self.env.step(actions)
+        self.step_s += time.perf_counter() - t0
+        return out
+
+
+def rollout_share(args) -> dict:
+    """Seconds per step of train.collect and of the backend's step inside it (the run with the fastest step)."""
+    import torch
+
+    from marl_sa import checkpoint, train
+
+    torch.set_num_threads(1)
+    model, _, _ = checkpoint.load_policy(args.policy)
+    best = None
+    for k in range(args.repeats):
+        env = FastVectorEnv(args.fast_envs, args.seed + k, EnvConfig())
+        batch = train.collect(env, env.reset(), model, 100, train.Rollout(), [])  # into traffic first
+        timed = _TimedSteps(env)
+        t0 = time.perf_counter()
+        train.collect(timed, batch, model, args.horizon, train.Rollout(), [])
+        run_s = dict(step_s=(time.perf_counter() - t0) / args.horizon, env_s=timed.step_s / args.horizon)
+        best = run_s if best is None or run_s["step_s"] < best["step_s"] else best
+    return best
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fast-envs", type=int, default=8)
@@ -68,6 +104,7 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-bluesky", action="store_true", help="time the fast backend only")
     parser.add_argument("--workdir", default=None, help="BlueSky workdir (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    parser.add_argument("--policy", default=None, help="also time the trainer's rollout with this policy in the loop")
     args = parser.parse_args(argv)
 
     config = EnvConfig()
@@ -110,6 +147,12 @@ def main(argv=None) -> int:
     if "bluesky" in results:
         line += f", {PAPER_ENV_STEPS / blue / 3600:.1f} h with BlueSky"
     print(line + " (environment only; the policy's forward pass is separate)")
+    if args.policy:
+        results["rollout"] = rollout_share(args)
+        r = results["rollout"]
+        print(f"trainer's rollout (train.collect, {args.fast_envs} fast envs, {args.policy} in the loop, 1 torch "
+              f"thread): {1e3 * r['step_s']:.2f} ms per step, of which the backend's step {1e3 * r['env_s']:.2f} ms "
+              f"({100 * r['env_s'] / r['step_s']:.0f}%; best of {args.repeats})")
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(results, fh, indent=2)
