@@ -46,13 +46,13 @@ def main(argv=None) -> int:
     per_update_s = float(np.median(recent))
     remaining = max(args.updates - n, 0)
     total_h = (wall_used.sum() + remaining * per_update_s) / 3600.0
-    g = good
     print(f"{args.run}: {n} updates measured ({len(excluded & set(m['update'].astype(int)))} excluded, counted at "
           f"the median {np.median(wall[good]):.1f} s)")
-    print(f"  so far: {wall_used.sum() / 3600.0:.2f} h; {m['transitions'][g].mean():,.0f} transitions per update "
-          f"(last {len(recent)}: {m['transitions'][g][-args.last:].mean():,.0f})")
-    print(f"  per transition: rollout {1e6 * m['rollout_s'][g].sum() / m['transitions'][g].sum():.0f} us, "
-          f"PPO update {1e6 * m['update_s'][g].sum() / m['transitions'][g].sum():.0f} us")
+    print(f"  so far: {wall_used.sum() / 3600.0:.2f} h; {m['transitions'][good].mean():,.0f} transitions per update "
+          f"(last {len(recent)}: {m['transitions'][good][-args.last:].mean():,.0f})")
+    per_transition = {k: 1e6 * m[k][good].sum() / m["transitions"][good].sum() for k in ("rollout_s", "update_s")}
+    print(f"  per transition: rollout {per_transition['rollout_s']:.0f} us, "
+          f"PPO update {per_transition['update_s']:.0f} us")
     print(f"  last {len(recent)} updates: median {per_update_s:.1f} s per update")
     print(f"  projected: {total_h:.2f} h for {args.updates} updates ({remaining} more at {per_update_s:.1f} s)")
     return 0

@@ -62,7 +62,7 @@ class Args:
     # BlueSky backend: environment 0 in the trainer's process (auto: when the environments are no more than the
     # cores, where it measured faster; no: every environment in a worker, each with a step timeout).
     env_in_process: str = "auto"
-    threads: int = 1  # torch threads: the env workers share the 2 cores; 2 threads spin and lose under load
+    threads: int = 1  # torch threads: BlueSky's env workers share the cores; --backend fast: 2 measured faster (README)
     compile: bool = False  # torch.compile the transformer's encoder layers (policy.compile_encoder)
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
