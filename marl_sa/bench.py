@@ -8,6 +8,10 @@ removals, so every second simulates the same aircraft), with the environment's s
 - the single environment: ``SeparationEnv.step`` (PettingZoo dicts) and ``step_arrays`` (the vector
   workers' core), every agent holding its speed; ``step_arrays`` also in two processes side by side, with
   nothing exchanged: the ceiling of any two-worker vector env, which runs that step in each worker;
+- ``step_arrays`` with the controller's per-second work free (``Controller.update`` returns the tick of
+  the first second again, in no time), alone and two side by side: the bound that no faster metrics,
+  reward and features (a compiled kernel included) can pass, since what is left is reading BlueSky's state,
+  writing the advisories and the env's own bookkeeping;
 - ``VectorEnv`` with 1, 2 and 4 workers, and with 2 environments of which one runs in this process
   (``in_process=True``): steps/s per environment and in total.
 
@@ -92,7 +96,18 @@ def _child(args) -> None:
         for _ in range(steps):
             env.step({a: 1 for a in env.agents})
 
-    runs = {"raw": raw, "raw_asas": raw, "step_arrays": arrays, "step": dicts}
+    def free_controller(steps):
+        # The traffic never changes (no conflicts, no removals, no spawns after 0 s), so the first tick is
+        # what every later second would have produced, less its clock: the env runs its step around it.
+        controller = env.controller
+        first = controller.update(env._sim.snapshot(), with_reward=True)
+        controller.update = lambda *_, **__: first
+        try:
+            arrays(steps)
+        finally:
+            del controller.update
+
+    runs = {"raw": raw, "raw_asas": raw, "step_arrays": arrays, "step": dicts, "free_controller": free_controller}
     print("READY", flush=True)
     for line in sys.stdin:
         kind, steps = line.split()
@@ -214,7 +229,8 @@ def run_env_bench(args) -> dict:
     vecs = {str(n): VectorEnv(n, seed=0, config=config, workdir=workdir) for n in (1, 2, 4)}
     # Environment 0 in this process: the bench's own BlueSky, which nothing else here uses.
     vecs["2_in_process"] = VectorEnv(2, seed=0, config=config, workdir=workdir, in_process=True)
-    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", *vecs)
+    kinds = ("raw", "raw_asas", "step_arrays", "step", "free_controller", "side_by_side", "env_side_by_side",
+             "free_side_by_side", *vecs)
     times: dict[str, list[list[float]]] = {k: [] for k in kinds}  # per round: [wall s, CPU s per env]
     try:
         for child in (single, *pair):
@@ -222,10 +238,11 @@ def run_env_bench(args) -> dict:
         for vec in vecs.values():
             vec.reset()  # waits for the workers' BlueSky start
         for _ in range(args.repeats):
-            for kind in ("raw", "raw_asas", "step_arrays", "step"):
+            for kind in ("raw", "raw_asas", "step_arrays", "step", "free_controller"):
                 single.send(kind, args.steps)
                 times[kind].append(single.take())
-            for kind, child_kind in (("side_by_side", "raw"), ("env_side_by_side", "step_arrays")):
+            for kind, child_kind in (("side_by_side", "raw"), ("env_side_by_side", "step_arrays"),
+                                     ("free_side_by_side", "free_controller")):
                 for child in pair:
                     child.send(child_kind, args.steps)
                 both = [child.take() for child in pair]
@@ -266,6 +283,10 @@ def report(res: dict) -> str:
         ("SeparationEnv.step (PettingZoo dicts)", "step", 1, "raw", f"{one} (target >= {TARGET_SINGLE})"),
         # Two single envs with no exchange between them: what any 2-worker layout could reach at best.
         ("SeparationEnv.step_arrays, 2 processes side by side", "env_side_by_side", 2, "side_by_side", pair),
+        # What is left with metrics, reward and features at zero cost: no faster controller gets past it.
+        ("step_arrays with the controller's work free (bound of any faster controller)", "free_controller", 1,
+         "raw", one),
+        ("the same, 2 processes side by side", "free_side_by_side", 2, "side_by_side", pair),
         ("VectorEnv, 1 worker", "1", 1, "raw", one),
         ("VectorEnv, 2 workers", "2", 2, "side_by_side", f"{pair} (target >= {TARGET_TWO_WORKERS})"),
         ("VectorEnv, 2 envs, env 0 in this process (in_process=True)", "2_in_process", 2, "side_by_side",

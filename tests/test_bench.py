@@ -29,8 +29,8 @@ def test_env_bench_measures_every_row(bluesky_workdir, tmp_path):
                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     data = json.loads(out.read_text())
-    kinds = ("raw", "raw_asas", "step_arrays", "step", "side_by_side", "env_side_by_side", "1", "2", "4",
-             "2_in_process")
+    kinds = ("raw", "raw_asas", "step_arrays", "step", "free_controller", "side_by_side", "env_side_by_side",
+             "free_side_by_side", "1", "2", "4", "2_in_process")
     assert set(data["rates"]) == set(kinds)
     assert all(rate > 0 for rate in data["rates"].values())
     table = [line for line in res.stdout.splitlines() if line.startswith("| ")]
