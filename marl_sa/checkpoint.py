@@ -153,15 +153,35 @@ def load_training_state(
     return cfg, header.get("extra") or {}
 
 
+def read_training_state(path: str | os.PathLike) -> tuple[PolicyConfig, dict]:
+    """The config and extra data (update counter, run arguments) of a training state, checked as
+    `load_training_state` checks it, without loading it into anything. Raises CheckpointError."""
+    _, header, cfg = _read_pair(path, STATE_FORMAT)
+    return cfg, header.get("extra") or {}
+
+
 def export_policy(state_path: str | os.PathLike, out_path: str | os.PathLike) -> tuple[Path, Path]:
     """Write the weights of a training state as a policy checkpoint (what evaluation and the plugin load),
     with the state's extra data (update counter, run arguments) and ``exported_from``. Raises CheckpointError."""
     tensors, header, cfg = _read_pair(state_path, STATE_FORMAT)
     weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
     _check_fit(cfg, {k: tuple(v.shape) for k, v in weights.items()}, f"the weights in {_name(state_path)}")
+    out_json = checkpoint_paths(out_path)[1]
+    if out_json.is_file() and _format_of(out_json) == STATE_FORMAT:
+        raise CheckpointError(f"{_name(out_path)} is a training state: a policy written over it would lose the "
+                              "run's optimiser and RNG state (no --resume). Give the policy another name.")
     extra = dict(header.get("extra") or {}, exported_from=str(checkpoint_paths(state_path)[0]))
     data = save_tensors(weights, metadata={"format": POLICY_FORMAT})
     return _write_pair(out_path, data, _header(POLICY_FORMAT, cfg, extra, data))
+
+
+def _format_of(json_path: Path) -> str | None:
+    """The 'format' of a checkpoint header, or None where the file is no readable header."""
+    try:
+        header = json.loads(json_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return header.get("format") if isinstance(header, dict) else None
 
 
 def _split_optimizer(state_dict: dict) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -345,6 +365,11 @@ def main(argv=None) -> int:
         weights, _ = export_policy(args.state, args.out)
     except CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # OUT under a file, a folder one cannot write to
+        if err.filename is None:
+            raise
+        print(f"error: cannot write {err.filename}: {err.strerror}: give an OUT you can write to", file=sys.stderr)
         return 2
     print(weights)
     return 0

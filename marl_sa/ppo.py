@@ -53,6 +53,13 @@ class PPOConfig:
             raise ValueError(f"minibatch_size and epochs must be >= 1, got {self.minibatch_size}, {self.epochs}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}")
+        # A learning rate or coefficient of 0 switches its part off (a test's frozen run); below 0 or not
+        # finite, each would train towards the opposite of what it names, or to NaN.
+        for name, low, low_ok in (("clip", 0.0, False), ("max_grad_norm", 0.0, False), ("adam_eps", 0.0, False),
+                                  ("lr", 0.0, True), ("ent_coef", 0.0, True), ("vf_coef", 0.0, True)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and (value >= low if low_ok else value > low)):
+                raise ValueError(f"{name} must be a finite number {'>=' if low_ok else '>'} {low:g}, got {value}")
 
 
 class NonFiniteLossError(FloatingPointError):

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from marl_sa import checkpoint
+from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.metrics import ADHERENCE_TOL_MPS
@@ -43,6 +43,10 @@ METRIC_COLUMNS = (
     "value_loss", "approx_kl", "clip_fraction", "episodes", "nmacs", "los_s", "speed_adherence",
     "env_steps_per_s", "rollout_s", "update_s",
 )
+# What a resumed run must be given as it was started with: the rest (updates, threads, compile, where env 0
+# runs) may change between the parts of a run.
+RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
+                *REWARD_WEIGHTS, "ppo")
 
 
 @dataclass
@@ -92,7 +96,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--backend", choices=("bluesky", "fast"), default=Args.backend,
                    help="bluesky: the real simulator, one process per env; fast: all envs in one "
                         "NumPy program validated against BlueSky (marl_sa.fastsim). Evaluation always uses BlueSky")
-    p.add_argument("--case", default=Args.case, help="airspace to train on (training, a, b, c)")
+    p.add_argument("--case", choices=airspace.CASES, default=Args.case, help="airspace to train on")
     p.add_argument("--env-in-process", choices=("auto", "yes", "no"), default=Args.env_in_process,
                    help="bluesky backend: run environment 0 in this process instead of a worker (auto: when "
                         "--envs is no more than the cores; the batches are the same either way)")
@@ -115,12 +119,14 @@ def parse_args(argv=None) -> Args:
         value = getattr(ppo_defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
-            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes", "on"), default=value,
-                           metavar="BOOL", help=f"PPO {f.name} (default {value})")
+            p.add_argument(flag, type=_boolean, default=value, metavar="BOOL", help=f"PPO {f.name} (default {value})")
         else:
             p.add_argument(flag, type=type(value), default=value, help=f"PPO {f.name} (default {value})")
     ns = p.parse_args(argv)
-    ppo = PPOConfig(**{f.name: getattr(ns, f.name) for f in fields(PPOConfig)})
+    try:
+        ppo = PPOConfig(**{f.name: getattr(ns, f.name) for f in fields(PPOConfig)})
+    except ValueError as err:
+        p.error(f"PPO settings: {err}")
     out = ns.out or f"runs/{ns.policy}-{ns.layers}-s{ns.seed}"
     args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
                 seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
@@ -136,7 +142,23 @@ def parse_args(argv=None) -> Args:
     for name in ("updates", "envs", "horizon", "layers", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be at least 1")
+    if args.policy == "attention" and args.layers != Args.layers:
+        p.error("--layers sets the transformer's encoder layers; the attention baseline has none to set")
+    if args.backend == "fast":
+        from marl_sa.fastsim import SUPPORTED_CASES
+
+        if args.case not in SUPPORTED_CASES:
+            p.error(f"--backend fast simulates the training sector only, not case {args.case!r}: train cases a, b "
+                    "and c with --backend bluesky")
     return args
+
+
+def _boolean(text: str) -> bool:
+    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False,
+             "off": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a boolean: give true or false")
+    return value
 
 
 # --- rollout ----------------------------------------------------------------------------------------------
@@ -279,7 +301,15 @@ def final_values(model, batch) -> np.ndarray:
 # --- the run ------------------------------------------------------------------------------------------------
 def train(args: Args) -> Path:
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"--out {out} is a file: give a directory for the run")
+    ckpt = out / "checkpoint_last"
+    metrics_path = out / "metrics.csv"
+    if not args.resume and (ckpt.with_suffix(".safetensors").exists() or _has_rows(metrics_path)):
+        # A fresh start writes over config.json and metrics.csv: never over a run by a forgotten --resume (a
+        # run stopped in its first update has nothing to lose and starts again).
+        raise SystemExit(f"{out} already holds a run (checkpoint_last, metrics.csv): continue it with --resume, "
+                         "or give another --out")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     pcfg = PolicyConfig(kind=args.policy, layers=args.layers, signed_speed_deviation=args.signed_speed_deviation)
@@ -291,31 +321,39 @@ def train(args: Args) -> Path:
         compile_encoder(model)
     generator = torch.Generator().manual_seed(args.seed)
     start = 0
-    ckpt = out / "checkpoint_last"
     if args.resume:
         if not ckpt.with_suffix(".safetensors").exists():
             raise SystemExit(f"--resume: no checkpoint at {ckpt}.safetensors; start without --resume")
-        _, extra = checkpoint.load_training_state(ckpt, model, optimizer, {"minibatch": generator})
+        try:
+            _check_resumed_args(args, checkpoint.read_training_state(ckpt)[1].get("args") or {}, ckpt)
+            _, extra = checkpoint.load_training_state(ckpt, model, optimizer, {"minibatch": generator})
+        except checkpoint.CheckpointError as err:
+            raise SystemExit(f"--resume: {err}") from err
         start = int(extra["update"])
         print(f"resuming {out} after update {start}", file=sys.stderr)
-    (out / "config.json").write_text(json.dumps(dict(args.to_dict(), policy_config=pcfg.to_dict()), indent=2))
 
-    metrics_path = out / "metrics.csv"
-    rows = []
-    if args.resume and metrics_path.exists():  # keep only the updates the checkpoint has
-        with open(metrics_path) as f:
-            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= start]
-    with open(metrics_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        w.writerows(rows)
+    # New traffic after a resume: the episodes in flight when the run stopped are not recoverable. Built before
+    # anything is written, so that a run that cannot start leaves the folder as it was.
+    vec = make_vector_env(args, seed=args.seed * 100_003 + start)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(dict(args.to_dict(), policy_config=pcfg.to_dict()), indent=2))
+        rows = []
+        if args.resume and metrics_path.exists():  # keep only the updates the checkpoint has
+            with open(metrics_path) as f:
+                rows = [r for r in csv.DictReader(f) if int(r["update"]) <= start]
+        with open(metrics_path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+    except BaseException:
+        vec.close()
+        raise
 
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     writer = SummaryWriter(str(out / "tb"))
-    # New traffic after a resume: the episodes in flight when the run stopped are not recoverable.
-    vec = make_vector_env(args, seed=args.seed * 100_003 + start)
     done = start
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
@@ -383,13 +421,45 @@ def _init_weights(model, path: str) -> None:
     model.load_state_dict(source.state_dict())
 
 
+def _has_rows(csv_path: Path) -> bool:
+    if not csv_path.is_file():
+        return False
+    with open(csv_path) as f:
+        return sum(1 for line in f if line.strip()) > 1  # more than the header
+
+
+def _check_resumed_args(args: Args, saved: dict, ckpt: Path) -> None:
+    """Refuse to resume with other run-defining arguments than the run was started with (the saved ones)."""
+    given = args.to_dict()
+    changed = []
+    for name in RUN_DEFINING:
+        if name not in saved:  # a run saved before this argument existed
+            continue
+        if name == "ppo":
+            changed += [(f"--{k.replace('_', '-')}", v, given["ppo"].get(k)) for k, v in saved["ppo"].items()
+                        if given["ppo"].get(k, v) != v]
+        elif saved[name] != given[name]:
+            changed.append((f"--{name.replace('_', '-')}", saved[name], given[name]))
+    if changed:
+        started = ", ".join(f"{flag} {old}" for flag, old, _ in changed)
+        now = ", ".join(f"{flag} {new}" for flag, _, new in changed)
+        raise SystemExit(f"--resume: {ckpt.parent} was started with {started} (this call: {now}); resume with "
+                         "the run's own values, or start a new run in another --out")
+
+
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    out = train(args)
+    try:
+        out = train(args)
+    except OSError as err:  # --out under a file, a folder one cannot write to, a full disk
+        if err.filename is None:  # not about a file of the run
+            raise
+        raise SystemExit(f"error: cannot write {err.filename}: {err.strerror}: give an --out you can write to "
+                         "(a resumable run keeps its checkpoint_last)") from err
     print(f"done: {out}/policy.safetensors")
     return 0
 

@@ -269,3 +269,16 @@ def test_export_of_a_policy_or_nothing_says_what_is_wrong(tmp_path, capsys):
     assert main(["export", str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
     assert "no training state" in capsys.readouterr().err
     assert not (tmp_path / "out.json").exists()
+
+
+def test_export_never_writes_over_a_training_state(tmp_path, capsys):
+    cfg = PolicyConfig(**SMALL)
+    model = make_policy(cfg)
+    save_training_state(tmp_path / "state", model, make_optimizer(model, PPOConfig()), cfg, {"update": 3})
+    before = (tmp_path / "state.safetensors").read_bytes()
+    assert main(["export", str(tmp_path / "state"), str(tmp_path / "state")]) == 2
+    assert "is a training state" in capsys.readouterr().err
+    assert (tmp_path / "state.safetensors").read_bytes() == before
+    (tmp_path / "afile").write_text("")
+    assert main(["export", str(tmp_path / "state"), str(tmp_path / "afile" / "policy")]) == 2
+    assert "cannot write" in capsys.readouterr().err

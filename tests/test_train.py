@@ -228,3 +228,57 @@ def test_checkpoint_written_by_trainer_gives_the_plugins_actions(tmp_path):
     with torch.inference_mode():
         logits, _ = model(torch.from_numpy(own), torch.from_numpy(intr), torch.from_numpy(mask))
     np.testing.assert_array_equal(advisor.actions(Tick), logits.argmax(-1).numpy())
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--case", "zzz"], "--case"),
+    (["--backend", "fast", "--case", "a"], "training sector only"),
+    (["--policy", "attention", "--layers", "3"], "attention baseline"),
+    (["--clip", "-1"], "clip"),
+    (["--lr", "nan"], "lr"),
+    (["--max-grad-norm", "-5"], "max_grad_norm"),
+    (["--ent-coef", "inf"], "ent_coef"),
+    (["--adam-eps", "0"], "adam_eps"),
+    (["--minibatch-size", "0"], "minibatch_size"),
+    (["--gamma", "2"], "gamma"),
+    (["--norm-adv", "flase"], "not a boolean"),
+])
+def test_bad_arguments_are_refused_before_anything_starts(argv, said, capsys):
+    from marl_sa.train import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv)
+    assert exc.value.code == 2 and said in capsys.readouterr().err
+
+
+def test_booleans_and_zero_coefficients_parse():
+    from marl_sa.train import parse_args
+
+    args = parse_args(["--norm-adv", "false", "--clip-vloss", "On", "--lr", "0", "--ent-coef", "0"])
+    assert args.ppo.norm_adv is False and args.ppo.clip_vloss is True and args.ppo.lr == 0.0
+
+
+def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_arguments(tmp_path):
+    out = tmp_path / "run"
+    base = ("--backend", "fast", "--updates", "1", "--seed", "5")
+    res = _train(out, *base)
+    assert res.returncode == 0, res.stderr[-3000:]
+    files = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    refusals = [
+        ((), "already holds a run"),  # a forgotten --resume
+        (("--resume", "--envs", "2"), "was started with --envs 1 (this call: --envs 2)"),
+        (("--resume", "--policy", "attention"), "--policy transformer"),
+        (("--resume", "--gamma", "0.9"), "--gamma 0.99"),
+    ]
+    for extra, said in refusals:
+        res = _train(out, *base, *extra, timeout=60)
+        assert res.returncode != 0 and said in res.stderr, (extra, res.stderr[-2000:])
+        assert "Traceback" not in res.stderr, res.stderr[-2000:]
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == files, extra
+    # What may change between the parts of a run: the update count, the threads.
+    res = _train(out, "--backend", "fast", "--updates", "2", "--seed", "5", "--resume", "--threads", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert [int(r["update"]) for r in _rows(out / "metrics.csv")] == [1, 2]
+    (tmp_path / "afile").write_text("")
+    res = _train(tmp_path / "afile", *base, timeout=60)
+    assert res.returncode != 0 and "is a file" in res.stderr and "Traceback" not in res.stderr
