@@ -674,16 +674,14 @@ def evaluate(args) -> int:
             raise UsageError(f"--cases {args.cases}: expected a comma-separated list of {', '.join(airspace.CASES)}")
         if args.episodes < 1 or args.seed < 0:
             raise UsageError("--episodes must be at least 1 and --seed non-negative")
+        _check_run_args(args)
         (out / "scenarios").mkdir(parents=True, exist_ok=True)
         for case in cases:
             paths = write_set(case, args.episodes, args.seed, out / "scenarios")
             patterns += [str(p) for p in paths]
     if not patterns:
         raise UsageError("nothing to evaluate: give --scenarios DIR_OR_GLOB... or --cases a,b,c")
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers must be at least 1, got {args.workers}")
-    if args.time_limit is not None and not args.time_limit > 0:
-        raise UsageError(f"--time-limit must be positive seconds, got {args.time_limit}")
+    _check_run_args(args)
     files = find_scenarios(patterns)
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / "episodes.csv"
@@ -714,6 +712,8 @@ def evaluate(args) -> int:
                 rows_file.flush()
                 run.done += 1
                 run.failed += 1
+                hint = "" if s.unreadable or not s.problems else " (mend the line, or run it without: --lenient)"
+                print(f"[{run.done}/{run.total}] {p.tag} {s.name}: failed: {reason}{hint}", flush=True)
                 continue
             if s.problems:
                 job["file_warnings"] = list(s.problems)
@@ -739,7 +739,8 @@ def evaluate(args) -> int:
         rows_file.close()
     rows = read_rows(rows_path)
     write_summary(out, rows)
-    print(f"{run.done} episodes run ({run.failed} failed); {rows_path}, {out / 'summary.md'}")
+    print(f"{run.done} episodes run ({run.failed} failed); {rows_path}, {out / 'summary.md'}"
+          + (": the status column says why; --retry-failed reruns them" if run.failed else ""))
     if interrupted:
         print(f"interrupted: rerun the same command to resume ({rows_path} holds every finished episode)",
               file=sys.stderr)
@@ -750,6 +751,13 @@ def evaluate(args) -> int:
 
 
 # --------------------------------------------------------------------------------------- summaries
+
+
+def _check_run_args(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {args.workers}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise UsageError(f"--time-limit must be positive seconds, got {args.time_limit}")
 
 
 def density_bins(case: str) -> tuple[tuple[float, str], ...]:
@@ -961,6 +969,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except OSError as e:  # --out a file or under one, a folder one cannot write to
+        if e.filename is None:  # not about a file or folder
+            raise
+        print(f"error: cannot write {e.filename}: {e.strerror}: give an --out you can write to", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

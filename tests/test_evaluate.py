@@ -9,7 +9,9 @@ Geometry sits on the equator, where BlueSky's kinematics and marl_sa.geo agree t
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import math
 import os
 import shutil
@@ -107,11 +109,13 @@ def batch(tmp_path_factory, bluesky_workdir):
     scen = write_scenarios(root / "scn")
     out = root / "out"
     t0 = time.perf_counter()
-    code = E.evaluate(cli_args(policy=["none", "mvp"], scenarios=[str(scen)], out=out, workers=2,
-                               bluesky_dir=bluesky_workdir))
+    console = io.StringIO()
+    with contextlib.redirect_stdout(console):
+        code = E.evaluate(cli_args(policy=["none", "mvp"], scenarios=[str(scen)], out=out, workers=2,
+                                   bluesky_dir=bluesky_workdir))
     wall_s = time.perf_counter() - t0
     rows = {(r["policy"], r["scenario"]): r for r in E.read_rows(out / "episodes.csv")}
-    return dict(code=code, out=out, scen=scen, rows=rows, wall_s=wall_s)
+    return dict(code=code, out=out, scen=scen, rows=rows, wall_s=wall_s, console=console.getvalue())
 
 
 def row(batch, policy, scenario):
@@ -191,6 +195,9 @@ def test_broken_files_are_failed_rows_with_reasons(batch):
                                                                       "(its commands: ECHO;")
         for name in ("bad_stamp", "bad_command", "no_aircraft"):
             assert row(batch, policy, name)["nmacs"] == ""
+        # Said on the console too, with what to do, not only in episodes.csv.
+        assert f"{policy} bad_stamp: failed: line 3: no time stamp" in batch["console"]
+    assert "--lenient" in batch["console"] and "--retry-failed" in batch["console"]
 
 
 def test_tracks_are_written_per_policy(batch):
