@@ -410,13 +410,19 @@ def read_curves(run_dir: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise UsageError(f"{run_dir}: no metrics.csv (not a run folder of python -m marl_sa.train)")
     with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    missing = {"update", "lambda_return", "entropy"} - set(rows[0] if rows else ())
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    missing = {"update", "lambda_return", "entropy"} - set(reader.fieldnames or ())
     if missing:
         raise UsageError(f"{path}: lacks column(s) {', '.join(sorted(missing))}")
+    if not rows:
+        raise UsageError(f"{path}: no update finished yet; plot the run after its first update")
 
     def col(name):
-        return np.array([float(r[name]) if r[name] not in ("", "nan") else math.nan for r in rows])
+        try:
+            return np.array([float(r[name]) if r[name] not in ("", "nan", None) else math.nan for r in rows])
+        except ValueError as err:
+            raise UsageError(f"{path}: column {name}: {err}; the file is damaged") from err
 
     return {"update": col("update"), "lambda_return": col("lambda_return"), "entropy": col("entropy")}
 
@@ -500,7 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "curves" and not 0.0 < args.alpha <= 1.0:
+        parser.error(f"--alpha {args.alpha}: the EMA weight of each new update must lie in (0, 1]")
+    if args.command == "episode" and args.gif and args.frames < 2:
+        parser.error(f"--frames {args.frames}: an animation needs at least 2 frames")
     try:
         if args.command == "episode":
             ep, tag = load_episode(args.dir, args.scenario, args.policy)
@@ -512,6 +523,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(plot_curves(args.runs, args.out, args.alpha))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as e:  # --out under a file, a folder one cannot write to
+        if e.filename is None:  # not about a file or folder
+            raise
+        print(f"error: cannot write {e.filename}: {e.strerror}: give an --out you can write to", file=sys.stderr)
         return EXIT_USAGE
     return EXIT_OK
 

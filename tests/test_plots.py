@@ -148,3 +148,23 @@ def test_training_curves_png(tmp_path):
     assert plots.main(["curves", *map(str, runs), "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == PNG_MAGIC and out.stat().st_size > 30_000
     assert plots.main(["curves", str(tmp_path / "missing"), "--out", str(out)]) == plots.EXIT_USAGE
+
+
+def test_curves_input_errors_are_one_line(tmp_path, capsys):
+    run = write_run(tmp_path / "run", "transformer", 1, [], 0)  # started, no update finished yet
+    out = tmp_path / "c.png"
+    assert plots.main(["curves", str(run), "--out", str(out)]) == plots.EXIT_USAGE
+    assert "no update finished yet" in capsys.readouterr().err
+    with open(run / "metrics.csv", "a") as f:
+        f.write("1,100,x,1.0\n")
+    assert plots.main(["curves", str(run), "--out", str(out)]) == plots.EXIT_USAGE
+    assert "lambda_return" in capsys.readouterr().err
+    for alpha in ("0", "3"):
+        with pytest.raises(SystemExit):
+            plots.main(["curves", str(run), "--out", str(out), "--alpha", alpha])
+        assert "--alpha" in capsys.readouterr().err
+    good = write_run(tmp_path / "good", "transformer", 1, [1.0, 2.0], 0)
+    (tmp_path / "afile").write_text("")
+    assert plots.main(["curves", str(good), "--out", str(tmp_path / "afile" / "c.png")]) == plots.EXIT_USAGE
+    assert "cannot write" in capsys.readouterr().err
+    assert not out.exists()
