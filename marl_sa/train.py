@@ -144,6 +144,8 @@ def parse_args(argv=None) -> Args:
             p.error(f"--{name} must be at least 1")
     if args.policy == "attention" and args.layers != Args.layers:
         p.error("--layers sets the transformer's encoder layers; the attention baseline has none to set")
+    if args.resume:
+        args = _resumed(args, _explicit(p, argv), p)
     if args.backend == "fast":
         from marl_sa.fastsim import SUPPORTED_CASES
 
@@ -151,6 +153,37 @@ def parse_args(argv=None) -> Args:
             p.error(f"--backend fast simulates the training sector only, not case {args.case!r}: train cases a, b "
                     "and c with --backend bluesky")
     return args
+
+
+def _explicit(parser: argparse.ArgumentParser, argv) -> set[str]:
+    """The destinations of the options given on the command line (not left at their defaults)."""
+    defaults = {a.dest: a.default for a in parser._actions}
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    try:
+        return set(vars(parser.parse_args(argv)))
+    finally:
+        for action in parser._actions:
+            action.default = defaults[action.dest]
+
+
+def _resumed(args: Args, explicit: set[str], parser: argparse.ArgumentParser) -> Args:
+    """--resume continues the run as it was started: the run-defining arguments not given come from its
+    checkpoint; one given with another value than the run's is refused (`_check_resumed_args`)."""
+    ckpt = Path(args.out) / "checkpoint_last"
+    if not ckpt.with_suffix(".safetensors").exists():
+        return args  # train() says there is nothing to resume
+    try:
+        saved = checkpoint.read_training_state(ckpt)[1].get("args") or {}
+    except checkpoint.CheckpointError as err:
+        parser.error(f"--resume: {err}")
+    taken = {name: saved[name] for name in RUN_DEFINING if name in saved and name != "ppo" and name not in explicit}
+    ppo_fields = {f.name for f in fields(PPOConfig)}
+    ppo = {k: v for k, v in (saved.get("ppo") or {}).items() if k in ppo_fields and k not in explicit}
+    try:
+        return replace(args, **taken, ppo=replace(args.ppo, **ppo))
+    except (TypeError, ValueError) as err:
+        parser.error(f"--resume: the arguments saved in {ckpt} do not fit this marl-sa ({err}); start a new run")
 
 
 def _boolean(text: str) -> bool:

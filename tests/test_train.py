@@ -275,10 +275,13 @@ def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_argumen
         assert res.returncode != 0 and said in res.stderr, (extra, res.stderr[-2000:])
         assert "Traceback" not in res.stderr, res.stderr[-2000:]
         assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == files, extra
-    # What may change between the parts of a run: the update count, the threads.
-    res = _train(out, "--backend", "fast", "--updates", "2", "--seed", "5", "--resume", "--threads", "2")
+    # What may change between the parts of a run: the update count, the threads; what is not given comes from
+    # the run (here the backend and the seed).
+    res = _train(out, "--updates", "2", "--resume", "--threads", "2")
     assert res.returncode == 0, res.stderr[-3000:]
     assert [int(r["update"]) for r in _rows(out / "metrics.csv")] == [1, 2]
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["backend"], cfg["seed"], cfg["threads"]) == ("fast", 5, 2)
     (tmp_path / "afile").write_text("")
     res = _train(tmp_path / "afile", *base, timeout=60)
     assert res.returncode != 0 and "is a file" in res.stderr and "Traceback" not in res.stderr
