@@ -177,7 +177,9 @@ def _resumed(args: Args, explicit: set[str], parser: argparse.ArgumentParser) ->
         saved = checkpoint.read_training_state(ckpt)[1].get("args") or {}
     except checkpoint.CheckpointError as err:
         parser.error(f"--resume: {err}")
-    taken = {name: saved[name] for name in RUN_DEFINING if name in saved and name != "ppo" and name not in explicit}
+    # The run's length too, unless given: a run started with --updates 300 resumes towards 300.
+    taken = {name: saved[name] for name in (*RUN_DEFINING, "updates")
+             if name in saved and name != "ppo" and name not in explicit}
     ppo_fields = {f.name for f in fields(PPOConfig)}
     ppo = {k: v for k, v in (saved.get("ppo") or {}).items() if k in ppo_fields and k not in explicit}
     try:

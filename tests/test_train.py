@@ -282,6 +282,9 @@ def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_argumen
     assert [int(r["update"]) for r in _rows(out / "metrics.csv")] == [1, 2]
     cfg = json.loads((out / "config.json").read_text())
     assert (cfg["backend"], cfg["seed"], cfg["threads"]) == ("fast", 5, 2)
+    from marl_sa.train import parse_args
+
+    assert parse_args(["--out", str(out), "--resume"]).updates == 2  # the run's length, not the default 200
     (tmp_path / "afile").write_text("")
     res = _train(tmp_path / "afile", *base, timeout=60)
     assert res.returncode != 0 and "is a file" in res.stderr and "Traceback" not in res.stderr
