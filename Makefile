@@ -10,8 +10,9 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# The CPU build of PyTorch first: a plain `torch` requirement would pull a CUDA build of several GB.
+	# 2.13.0+cpu is a local wheel here; PyPI has no +cpu builds, so elsewhere PyTorch's CPU index serves it.
 	# GPU users: install the torch wheel for their CUDA first (see README), then run make.
-	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q torch==2.13.0 \
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q "torch==2.13.0+cpu" \
 		|| $(BIN)/python -m pip install -q torch --index-url https://download.pytorch.org/whl/cpu
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
