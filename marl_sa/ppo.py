@@ -55,11 +55,11 @@ class PPOConfig:
             raise ValueError(f"gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}")
         # A learning rate or coefficient of 0 switches its part off (a test's frozen run); below 0 or not
         # finite, each would train towards the opposite of what it names, or to NaN.
-        for name, low, low_ok in (("clip", 0.0, False), ("max_grad_norm", 0.0, False), ("adam_eps", 0.0, False),
-                                  ("lr", 0.0, True), ("ent_coef", 0.0, True), ("vf_coef", 0.0, True)):
+        for name, zero_ok in (("clip", False), ("max_grad_norm", False), ("adam_eps", False), ("lr", True),
+                              ("ent_coef", True), ("vf_coef", True)):
             value = getattr(self, name)
-            if not (math.isfinite(value) and (value >= low if low_ok else value > low)):
-                raise ValueError(f"{name} must be a finite number {'>=' if low_ok else '>'} {low:g}, got {value}")
+            if not (math.isfinite(value) and (value >= 0.0 if zero_ok else value > 0.0)):
+                raise ValueError(f"{name} must be a finite number {'>=' if zero_ok else '>'} 0, got {value}")
 
 
 class NonFiniteLossError(FloatingPointError):
