@@ -308,11 +308,14 @@ def run_episode(simulation, job: dict) -> dict:
 
     def check(messages: list[str]) -> str | None:
         for msg in messages:
-            head, _, why = msg.partition("\n")
-            head, why = head.strip(), _clip(why.removeprefix("Syntax error: "), 300)
+            head, _, said = msg.partition("\n")
+            head, said = head.strip(), said.removeprefix("Syntax error: ").strip()
+            why = _clip(said, 300)
             if why and head in own:
                 if head.startswith("MARLSA POLICY"):
-                    result["policy_error"] = why
+                    # Said once per policy, so whole (its hint is at the end); the plugin's fallback ("keeping
+                    # policy none") does not happen here: the policy is dropped from the evaluation.
+                    result["policy_error"] = said.split("; keeping policy ")[0]
                 return f"{' '.join(head.split()[:2])} failed: {why}"
             if why and head in line_of:
                 problem = f"line {line_of[head]} {_clip(head, 60)!r}: {why}"

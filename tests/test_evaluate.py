@@ -344,6 +344,9 @@ def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, b
                    "--bluesky-dir", str(bluesky_workdir))
     assert proc.returncode == E.EXIT_FAILED, proc.stderr
     assert "policy garbage could not be loaded" in proc.stderr
+    said = proc.stderr.split("policy garbage could not be loaded")[1]
+    assert "garbage.json is missing" in said and "keeping policy" not in said
+    assert said.rstrip().endswith("baselines instead."), said  # the hint whole, not clipped
     assert (out / "scenarios" / "c_3_0.scn").exists()
     rows = {(r["policy"], r["scenario"]): r for r in E.read_rows(out / "episodes.csv")}
     assert sorted(rows) == [(p, s) for p in ("none", "transformer-1-s0") for s in ("c_3_0", "loiter")]
