@@ -668,6 +668,11 @@ def evaluate(args) -> int:
     out = Path(args.out)
     policies = resolve_policies(args.policy)
     patterns = list(args.scenarios or [])
+    # Checked before --cases writes its scenario files: a refused run leaves nothing behind.
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {args.workers}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise UsageError(f"--time-limit must be positive seconds, got {args.time_limit}")
     if args.cases:
         from marl_sa.scenarios import write_set
 
@@ -677,14 +682,12 @@ def evaluate(args) -> int:
             raise UsageError(f"--cases {args.cases}: expected a comma-separated list of {', '.join(airspace.CASES)}")
         if args.episodes < 1 or args.seed < 0:
             raise UsageError("--episodes must be at least 1 and --seed non-negative")
-        _check_run_args(args)
         (out / "scenarios").mkdir(parents=True, exist_ok=True)
         for case in cases:
             paths = write_set(case, args.episodes, args.seed, out / "scenarios")
             patterns += [str(p) for p in paths]
     if not patterns:
         raise UsageError("nothing to evaluate: give --scenarios DIR_OR_GLOB... or --cases a,b,c")
-    _check_run_args(args)
     files = find_scenarios(patterns)
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / "episodes.csv"
@@ -754,13 +757,6 @@ def evaluate(args) -> int:
 
 
 # --------------------------------------------------------------------------------------- summaries
-
-
-def _check_run_args(args) -> None:
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers must be at least 1, got {args.workers}")
-    if args.time_limit is not None and not args.time_limit > 0:
-        raise UsageError(f"--time-limit must be positive seconds, got {args.time_limit}")
 
 
 def density_bins(case: str) -> tuple[tuple[float, str], ...]:
