@@ -38,13 +38,12 @@ DT 1 (tests/test_fastsim.py flies both side by side):
 The per-second logic is the controller's (`Controller.update`): desired CAS = the CAS of the first tick,
 deadline = first-seen time + route length left / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival
 and deadline, and the reward, features and LoS/NMAC events from the shared kernels the controller uses
-(`metrics.pairwise` once, then `PairGeometry.separation_masks`, `reward.reward_of`, `features.observe_pairs`;
-`features.observe_within` where no geometry is at hand), each called once per second for all environments:
-the aircraft of environment e go in at altitude + e x `LAYER_M`, so no pair across environments is
-vertically close and each call computes every environment's own pairs, bit for bit as a call per environment
-would. The episode metrics are `metrics.EpisodeMetrics`'s sums kept as arrays. ``reference=True`` runs the
-shared `Controller` itself, one per environment and one call per second (several times slower): the
-tests hold the batched path to it.
+(the geometry once, then `PairGeometry.separation_masks`, `reward.reward_of`, `features.observe_pairs`), each
+called once per second for all environments: the geometry is `metrics.pairwise_groups`, which pairs each
+aircraft with its own environment's aircraft only (E n^2 pair entries, not the (E n)^2 of one sky of them
+all), bit for bit as a call per environment would. The episode metrics are `metrics.EpisodeMetrics`'s sums
+kept as arrays. ``reference=True`` runs the shared `Controller` itself, one per environment and one call per
+second (several times slower): the tests hold the batched path to it.
 """
 
 from __future__ import annotations
@@ -84,7 +83,6 @@ EC35_AXMAX_MPS2 = 3.5  # perfoap.calc_axmax: axmax_rotor
 
 DT_S = 1.0
 SPAWN_EPS_S = 1e-9  # env.py spawns a flight when spawn_time <= now + 1e-9
-LAYER_M = 1.0e6  # altitude between environments in the shared calls: beyond any zone or feature filter
 _CAUSES = ("nmac", "destination", "eta")  # codes 1, 2, 3; the controller's precedence, first wins
 
 
@@ -210,8 +208,6 @@ class FastVectorEnv:
         self.reference = reference
         ccfg = self.config.controller
         self._controllers = [Controller(ccfg) for _ in range(n_envs)]  # cas_targets; the whole tick if reference
-        self._max_vertical_m = min(ccfg.max_vertical_m if ccfg.max_vertical_m is not None else np.inf,
-                                   0.5 * LAYER_M)
         ref = metrics.EpisodeMetrics()  # the event definitions of the controller's metrics
         self._m_radii = (ref.r_pz_m, ref.r_nmac_m, ref.h_pz_m, ref.h_nmac_m)
         self._m_tol_mps = ref.adherence_tol_mps
@@ -242,7 +238,6 @@ class FastVectorEnv:
         self._pos = np.zeros((n_envs * n_s, 2))
         self._vel = np.zeros((n_envs * n_s, 2))
         self._selspd, self._alt = f8(), f8()
-        self._alt_layer = f8()  # altitude + e * LAYER_M: the shared functions' view of environment e
         self._wplat, self._wplon = f8(), f8()
         self._leg = Leg(f8(), f8(), f8(), f8())
         self._desired, self._deadline = f8(), f8(np.inf)
@@ -412,7 +407,6 @@ class FastVectorEnv:
             arr[k] = value
         self._clat[k], self._clon[k] = plan.centre_lat_deg, plan.centre_lon_deg
         self._alt[k] = alt_m  # one flight level for every flight of a plan
-        self._alt_layer[k] = alt_m + k * LAYER_M
         for f, flight in enumerate(plan.flights):
             if flight.actype != ACTYPE or len(flight.waypoints_m) != 2:
                 raise ValueError(f"{flight.callsign}: the fast backend flies {ACTYPE} on one straight leg, got "
@@ -512,18 +506,20 @@ class FastVectorEnv:
         self._next_due_s[k] = self._f_spawn_s[k][left].min() if left.any() else np.inf
 
     def _fly(self, sub) -> None:
-        """Traffic.update of every slot of ``sub`` (slots not in the air fly too, harmlessly, unread)."""
-        if isinstance(sub, slice):  # every environment: whole arrays in, new arrays kept
-            out = fly_second(self._lat, self._lon, self._hdg, self._tas, self._lnav, self._selspd, self._leg,
-                             self._atm)
-            self._lat, self._lon, self._hdg, self._tas, self._cas, self._lnav = out[:6]
-        else:
-            out = fly_second(self._lat[sub], self._lon[sub], self._hdg[sub], self._tas[sub], self._lnav[sub],
-                             self._selspd[sub], Leg(*(a[sub] for a in self._leg)),
-                             Atmosphere(*(a[sub] for a in self._atm)))
-            self._lat[sub], self._lon[sub], self._hdg[sub], self._tas[sub], self._cas[sub], self._lnav[sub] = out[:6]
-        vel = self._vel.reshape(self.n_envs, self.n_slots, 2)
-        vel[sub, :, 0], vel[sub, :, 1] = out.gse_mps, out.gsn_mps
+        """Traffic.update of the aircraft in the air in ``sub`` (a slice of all environments, or indices)."""
+        # Only the slots in the air (about a sixth of them in the training sector): flying every slot, empty ones
+        # harmlessly, saved the gathers at 4 environments (2%) and cost 40% of the step at 128.
+        n_s = self.n_slots
+        envs = self._all if isinstance(sub, slice) else sub
+        flat = (envs[:, None] * n_s + np.arange(n_s))[self._active[envs]]  # env-major
+        env_of = flat // n_s
+        state = (self._lat, self._lon, self._hdg, self._tas, self._lnav, self._selspd)
+        out = fly_second(*(a.ravel()[flat] for a in state), Leg(*(a.ravel()[flat] for a in self._leg)),
+                         Atmosphere(*(a.ravel()[env_of] for a in self._atm)))
+        for a, value in zip((self._lat, self._lon, self._hdg, self._tas, self._cas, self._lnav), out[:6],
+                            strict=True):
+            a.ravel()[flat] = value
+        self._vel[flat, 0], self._vel[flat, 1] = out.gse_mps, out.gsn_mps
 
     # --- the controller's second, batched -----------------------------------------------------------
     def _tick(self, sub, envs: np.ndarray, with_reward: bool) -> None:
@@ -545,10 +541,11 @@ class FastVectorEnv:
         east, north = geo.latlon_to_enu(self._lat.ravel()[flat], self._lon.ravel()[flat], clat, clon)
         pos = np.stack([east, north], axis=1)
         self._pos[flat] = pos
-        alt = self._alt_layer.ravel()[flat]
+        alt = self._alt.ravel()[flat]
 
-        # The geometry once for metrics, reward and the next batch's features, as the controller shares it.
-        pairs = metrics.pairwise(pos, self._vel[flat], alt)
+        # The geometry once for metrics, reward and the next batch's features, as the controller shares it;
+        # each environment's own pairs only.
+        pairs = metrics.pairwise_groups(pos, self._vel[flat], alt, env_of)
         # EpisodeMetrics.update, summed per environment.
         los, nmac = pairs.separation_masks(*self._m_radii, alt)
         n = act.sum(axis=1)
@@ -561,7 +558,7 @@ class FastVectorEnv:
         self._m_los_s[sub] += los_pairs[sub]
         in_nmac = nmac.any(axis=1)
         if in_nmac.any():
-            for i, j in zip(*np.nonzero(np.triu(nmac, k=1)), strict=True):
+            for i, j in zip(*pairs.partners(nmac), strict=True):
                 self._m_nmac_pairs[env_of[i]].add(tuple(sorted((self._cs[flat[i]], self._cs[flat[j]]))))
 
         cfg = self.config.controller
@@ -684,17 +681,14 @@ class FastVectorEnv:
             return (flat, *self._observe_reference(flat, envs))
         ccfg = self.config.controller
         if self._geometry is not None and np.array_equal(self._geometry[0], flat):
-            cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
-            obs = features.observe_pairs(
-                self._geometry[1], self._hdg.ravel()[flat], features.ownship_columns(cas, cas - desired),
-                ccfg.max_range_m, ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt_layer.ravel()[flat],
-                max_vertical_m=self._max_vertical_m,
-            )
-            return flat, obs.ownship, obs.intruders, obs.mask
-        obs = features.observe_within(
-            self._pos[flat], self._vel[flat], self._hdg.ravel()[flat], self._cas.ravel()[flat],
-            self._desired.ravel()[flat], ccfg.max_range_m, ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m,
-            alt_m=self._alt_layer.ravel()[flat], max_vertical_m=self._max_vertical_m,
+            pairs = self._geometry[1]
+        else:  # environments that started an episode since the last tick of them all: their positions now
+            pairs = metrics.pairwise_groups(self._pos[flat], self._vel[flat], self._alt.ravel()[flat],
+                                            flat // self.n_slots)
+        cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
+        obs = features.observe_pairs(
+            pairs, self._hdg.ravel()[flat], features.ownship_columns(cas, cas - desired), ccfg.max_range_m,
+            ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt.ravel()[flat], max_vertical_m=ccfg.max_vertical_m,
         )
         return flat, obs.ownship, obs.intruders, obs.mask
 

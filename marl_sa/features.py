@@ -291,25 +291,29 @@ def observe_pairs(
 
 
 def _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, pairs):
-    """(candidates (N, N) bool or None for all pairs, flat index, row, column) of the pairs to observe."""
+    """(candidates (N, N) bool or None for all pairs, flat index, row, column) of the pairs to observe; with a
+    grouped ``pairs`` (`metrics.pairwise_groups`), candidates are (N, C) and the column is the intruder's row."""
     range2_m2 = max_range_m * max_range_m
-    if (n > 1 and max_vertical_m is None and (max_intruders is None or max_intruders >= n - 1)
+    grouped = pairs is not None and pairs.cols is not None
+    if (n > 1 and not grouped and max_vertical_m is None and (max_intruders is None or max_intruders >= n - 1)
             and d2_m2.max() <= range2_m2):
         # Everyone sees everyone (a sector's traffic): the pairs are the same every second.
         pair_flat, rows, cols = _all_pairs(n)
         return None, pair_flat, rows, cols
     candidates = d2_m2 <= range2_m2
-    candidates.reshape(-1)[:: n + 1] = False
+    candidates.reshape(-1)[pairs.self_flat if grouped else slice(None, None, n + 1)] = False
     if max_vertical_m is not None:
         alt = _as_per_aircraft(alt_m, "alt_m", n)
         dz_m = pairs.vertical_m(alt) if pairs is not None else np.abs(alt[None, :] - alt[:, None])
         candidates &= dz_m <= max_vertical_m
     if max_intruders is not None:
         candidates = _nearest_first(candidates, d2_m2, max_intruders)
-    # Row-major order puts each row's intruders in ascending j; flat indices are faster than 2-D ones.
+    # Row-major order puts each row's intruders in ascending j (a group's columns are in row order too); flat
+    # indices are faster than 2-D ones.
     pair_flat = candidates.ravel().nonzero()[0]
-    rows = pair_flat // max(n, 1)
-    cols = pair_flat - rows * n
+    width = candidates.shape[1]
+    rows = pair_flat // max(width, 1)
+    cols = pairs.cols.reshape(-1).take(pair_flat) if grouped else pair_flat - rows * width
     return candidates, pair_flat, rows, cols
 
 

@@ -59,17 +59,20 @@ def vertically_within(alt_m, h_m: float, n: int) -> np.ndarray:
 
 
 def _masks(
-    d_m: np.ndarray, dz_m: np.ndarray | None, r_pz_m: float, r_nmac_m: float, h_pz_m: float, h_nmac_m: float
+    d_m: np.ndarray, dz_m: np.ndarray | None, r_pz_m: float, r_nmac_m: float, h_pz_m: float, h_nmac_m: float,
+    self_flat: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The rule of `separation_masks` from horizontal (N, N) and vertical (N, N, or None) distances in m."""
+    """The rule of `separation_masks` from horizontal (N, N) and vertical (N, N, or None) distances in m;
+    with self_flat, (N, C) of a grouped geometry whose entries self_flat (flat indices) pair a row with itself."""
     los = d_m <= r_pz_m
     nmac = d_m <= r_nmac_m
     if dz_m is not None:
         los &= dz_m < h_pz_m
         nmac &= dz_m < h_nmac_m
-    step = los.shape[0] + 1
-    los.reshape(-1)[::step] = False  # the diagonal; cheaper than np.fill_diagonal or .flat for a few aircraft
-    nmac.reshape(-1)[::step] = False
+    # The diagonal by a strided view: cheaper than np.fill_diagonal or .flat for a few aircraft.
+    where = slice(None, None, los.shape[0] + 1) if self_flat is None else self_flat
+    los.reshape(-1)[where] = False
+    nmac.reshape(-1)[where] = False
     return los, nmac
 
 
@@ -103,9 +106,9 @@ def separation_masks(
 
 
 @functools.lru_cache(maxsize=64)
-def _no_pairs(n: int) -> np.ndarray:
-    """(n, n) all False, read-only: the masks of a second without any pair in LoS."""
-    return _read_only(np.zeros((n, n), dtype=bool))
+def _no_pairs(shape: tuple[int, int]) -> np.ndarray:
+    """All False, read-only, of the geometry's shape: the masks of a second without any pair in LoS."""
+    return _read_only(np.zeros(shape, dtype=bool))
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
@@ -120,12 +123,20 @@ class PairGeometry:
     work is numpy's per-call overhead, not arithmetic, so each quantity is computed here once per second
     instead of once per consumer; the arrays are read-only because every consumer sees the same ones.
     Build it with `pairwise`.
+
+    `pairwise_groups` builds the grouped form, for many independent skies in one call (the fast training
+    backend's environments): the arrays are (N, C), entry [i, s] describes the s-th aircraft of i's group
+    relative to i, and ``cols`` (N, C) names that aircraft's row (-1 where i's group has fewer than C). The
+    entries that pair i with itself are zero, as the diagonal of the square form; the padding entries lie
+    `PAD_DISTANCE_M` away, motionless relative to i, so no consumer's rule (LoS, NMAC, conflict, feature
+    range) ever selects one. Every consumer reduces over the last axis and reads ``cols`` to name a partner.
     """
 
-    __slots__ = ("n", "rel", "d2_m2", "d_m", "dv2_m2ps2", "dz_m", "_masks")
+    __slots__ = ("n", "rel", "d2_m2", "d_m", "dv2_m2ps2", "dz_m", "_masks", "cols", "self_flat", "_group_inputs")
 
     def __init__(self, rel: np.ndarray, dz_m: np.ndarray | None) -> None:
         self.n = rel.shape[1]
+        self.cols = self.self_flat = self._group_inputs = None  # the square form; see pairwise_groups
         # (4, N, N) as [dx_m, dy_m, dvx_mps, dvy_mps], or (2, N, N) without velocities: state_j - state_i
         rel.flags.writeable = False
         self.rel = rel
@@ -144,8 +155,21 @@ class PairGeometry:
         if alt_m is None:
             return None
         if self.dz_m is None:
-            self.dz_m = _read_only(_vertical_distance_m(alt_m, self.n))
+            if self.cols is None:
+                self.dz_m = _read_only(_vertical_distance_m(alt_m, self.n))
+            else:
+                alt = np.append(np.asarray(alt_m, dtype=np.float64).reshape(-1), 0.0)  # index -1: padding
+                self.dz_m = _read_only(np.abs(alt[self.cols] - alt[:-1, None]))
         return self.dz_m
+
+    def partners(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(i, j) rows of the pairs set in ``mask`` (N, N) or (N, C) of this geometry, each unordered pair
+        once with i < j, in row-major order."""
+        flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
+        rows = flat // max(mask.shape[1], 1)
+        cols = flat - rows * mask.shape[1] if self.cols is None else self.cols.reshape(-1)[flat]
+        first = rows < cols
+        return rows[first], cols[first]
 
     def separation_masks(self, r_pz_m: float, r_nmac_m: float, h_pz_m: float, h_nmac_m: float,
                          alt_m=None) -> tuple[np.ndarray, np.ndarray]:
@@ -156,9 +180,10 @@ class PairGeometry:
             if r_nmac_m <= r_pz_m and np.count_nonzero(self.d_m <= r_pz_m) == self.n:
                 # Only the diagonal is within r_pz_m horizontally: no pair is in LoS or NMAC (most seconds of a
                 # sector), and both masks are the shared all-False one.
-                masks = (_no_pairs(self.n),) * 2
+                masks = (_no_pairs(self.d_m.shape),) * 2
             else:
-                los, nmac = _masks(self.d_m, self.vertical_m(alt_m), r_pz_m, r_nmac_m, h_pz_m, h_nmac_m)
+                los, nmac = _masks(self.d_m, self.vertical_m(alt_m), r_pz_m, r_nmac_m, h_pz_m, h_nmac_m,
+                                   self.self_flat)
                 masks = (_read_only(los), _read_only(nmac))
             self._masks[key] = masks
         return masks
@@ -166,6 +191,9 @@ class PairGeometry:
     def subset(self, keep) -> PairGeometry:
         """The geometry of the aircraft selected by ``keep`` (bool (N,) or row indices), same values."""
         idx = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else np.asarray(keep, dtype=np.int64)
+        if self.cols is not None:  # the same subtractions on the kept aircraft: the same bits
+            state, alt, group = self._group_inputs
+            return _grouped(state[:, idx], None if alt is None else alt[idx], group[idx])
         rows, cols = idx[:, None], idx[None, :]
         sub = PairGeometry.__new__(PairGeometry)
         sub.n = idx.size
@@ -175,6 +203,7 @@ class PairGeometry:
         sub.dv2_m2ps2 = None if self.dv2_m2ps2 is None else _read_only(self.dv2_m2ps2[rows, cols])
         sub.dz_m = None if self.dz_m is None else _read_only(self.dz_m[rows, cols])
         sub._masks = {}
+        sub.cols = sub.self_flat = sub._group_inputs = None
         return sub
 
 
@@ -198,6 +227,74 @@ def pairwise(pos_m, vel_mps=None, alt_m=None) -> PairGeometry:
     return PairGeometry(rel, dz_m)
 
 
+# Where a grouped geometry's padding entries lie: beyond every range of the consumers (LoS, conflict look-ahead,
+# feature screens), yet with squares far from overflow.
+PAD_DISTANCE_M = 1.0e12
+
+
+def pairwise_groups(pos_m, vel_mps, alt_m, group) -> PairGeometry:
+    """`pairwise` of several independent skies at once: aircraft are paired only within their group.
+
+    group (N,) int, non-decreasing (each sky's aircraft together, e.g. environment-major rows); the other
+    inputs as `pairwise` (velocities required). The grouped form of `PairGeometry` (see there): (N, C) with C
+    the largest group, each pair's values the bits `pairwise` of its group alone gives. With E groups of n
+    aircraft it costs E n^2 pair entries instead of the (E n)^2 of one `pairwise` of them all.
+    """
+    pos = as_xy(pos_m, "pos_m")
+    vel = as_xy(vel_mps, "vel_mps")
+    if vel.shape != pos.shape:
+        raise ValueError(f"vel_mps must have shape {pos.shape}, got {vel.shape}")
+    group = np.asarray(group, dtype=np.int64).reshape(-1)
+    if group.shape != (pos.shape[0],) or (group.size > 1 and (np.diff(group) < 0).any()):
+        raise ValueError(f"group must be ({pos.shape[0]},) and non-decreasing, got shape {group.shape}")
+    alt = None if alt_m is None else np.asarray(alt_m, dtype=np.float64).reshape(-1)
+    if alt is not None and alt.shape != group.shape:
+        raise ValueError(f"alt_m must have shape {group.shape}, got {np.shape(alt_m)}")
+    return _grouped(np.concatenate((pos.T, vel.T)), alt, group)
+
+
+def _grouped(state: np.ndarray, alt: np.ndarray | None, group: np.ndarray) -> PairGeometry:
+    cols, pad, pad_any, self_flat = _group_layout(group)
+    # rel[c, i, s] = state[c, cols[i, s]] - state[c, i]: pairwise's subtraction, so pairwise's bits.
+    rel = state[:, cols] - state[:, :, None]
+    if pad_any:
+        rel[:, pad] = _PAD_REL
+    dz_m = None
+    if alt is not None:
+        dz_m = np.abs(np.append(alt, 0.0)[cols] - alt[:, None])
+    geometry = PairGeometry(rel, dz_m)
+    geometry.cols, geometry.self_flat = cols, self_flat
+    geometry._group_inputs = (state, alt, group)
+    return geometry
+
+
+_PAD_REL = np.array([[PAD_DISTANCE_M], [0.0], [0.0], [0.0]])  # dx, dy, dvx, dvy of a padding entry
+_LAYOUTS: dict[bytes, tuple] = {}  # the index arrays of a group layout: it changes only when traffic does
+
+
+def _group_layout(group: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray]:
+    """(cols (N, C), padding mask (N, C), any padding, flat indices of the self entries), read-only."""
+    key = group.tobytes()
+    layout = _LAYOUTS.get(key)
+    if layout is not None:
+        return layout
+    n = group.size
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]]) if n else np.zeros(0, np.int64)
+    counts = np.diff(np.r_[starts, n])
+    width = int(counts.max()) if n else 0
+    first = np.repeat(starts, counts)  # (N,) row of each aircraft's group's first aircraft
+    slot = np.arange(width)
+    cols = first[:, None] + slot
+    pad = slot >= np.repeat(counts, counts)[:, None]
+    cols[pad] = -1
+    self_flat = np.arange(n) * width + (np.arange(n) - first)
+    layout = (_read_only(cols), _read_only(pad), bool(pad.any()), _read_only(self_flat))
+    if len(_LAYOUTS) >= 4096:
+        _LAYOUTS.clear()
+    _LAYOUTS[key] = layout
+    return layout
+
+
 class StepEvents(NamedTuple):
     """The pairs in LoS and in NMAC at one update: sorted lists of (callsign, callsign), each sorted."""
 
@@ -205,12 +302,18 @@ class StepEvents(NamedTuple):
     nmac_pairs: list[tuple[str, str]]
 
 
-def _callsign_pairs(callsigns: Sequence[str], mask: np.ndarray) -> list[tuple[str, str]]:
-    flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
-    if flat.size == 0:  # most seconds
-        return []
-    rows, cols = np.divmod(flat, max(len(callsigns), 1))
-    rows, cols = rows[rows < cols], cols[rows < cols]  # each unordered pair once (the mask is symmetric)
+def _callsign_pairs(callsigns: Sequence[str], mask: np.ndarray,
+                    pairs: PairGeometry | None = None) -> list[tuple[str, str]]:
+    if pairs is not None and pairs.cols is not None:  # a grouped geometry's (N, C) masks
+        rows, cols = pairs.partners(mask)
+        if rows.size == 0:
+            return []
+    else:
+        flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
+        if flat.size == 0:  # most seconds
+            return []
+        rows, cols = np.divmod(flat, max(len(callsigns), 1))
+        rows, cols = rows[rows < cols], cols[rows < cols]  # each unordered pair once (the mask is symmetric)
     return sorted(tuple(sorted((callsigns[i], callsigns[j]))) for i, j in zip(rows, cols, strict=True))
 
 
@@ -276,7 +379,7 @@ class EpisodeMetrics:
 
         los, nmac = separation_masks(pos, alt_m, self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m,
                                      pairs=pairs)
-        return self._add(callsigns, los, nmac, np.abs(cas - desired), dt_s)
+        return self._add(callsigns, los, nmac, np.abs(cas - desired), dt_s, pairs)
 
     def add_second(self, callsigns: Sequence[str], pairs: PairGeometry, alt_m, speed_deviation_mps: np.ndarray,
                    dt_s: float = 1.0) -> StepEvents:
@@ -284,14 +387,14 @@ class EpisodeMetrics:
         (the controller, which shares them with the reward): the same sums, without re-checking the
         inputs. ``pairs`` is `pairwise` of the snapshot, alt_m as given to it (or None)."""
         los, nmac = pairs.separation_masks(self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m, alt_m)
-        return self._add(callsigns, los, nmac, speed_deviation_mps, dt_s)
+        return self._add(callsigns, los, nmac, speed_deviation_mps, dt_s, pairs)
 
     def _add(self, callsigns: Sequence[str], los: np.ndarray, nmac: np.ndarray, speed_deviation_mps: np.ndarray,
-             dt_s: float) -> StepEvents:
+             dt_s: float, pairs: PairGeometry | None = None) -> StepEvents:
         n = len(callsigns)
-        los_pairs = _callsign_pairs(callsigns, los)
+        los_pairs = _callsign_pairs(callsigns, los, pairs)
         # NMAC lies within LoS when its limits do (the defaults): no LoS, then no NMAC to look for.
-        nmac_pairs = _callsign_pairs(callsigns, nmac) if los_pairs or not self._nmac_within_los else []
+        nmac_pairs = _callsign_pairs(callsigns, nmac, pairs) if los_pairs or not self._nmac_within_los else []
         if nmac_pairs:
             self._nmac_pairs.update(nmac_pairs)
         self._callsigns.update(callsigns)

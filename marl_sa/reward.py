@@ -104,7 +104,8 @@ def _inf_row(n: int) -> np.ndarray:
 
 def time_to_los_s(pos_m, vel_mps, r_pz_m: float, alt_m=None, h_pz_m: float = H_PZ_M, *,
                   pairs: PairGeometry | None = None) -> np.ndarray:
-    """Time (N, N) in s until each pair first comes within r_pz_m horizontally, flying straight on.
+    """Time (N, N) in s until each pair first comes within r_pz_m horizontally, flying straight on ((N, C)
+    for a grouped ``pairs``, `metrics.pairwise_groups`).
 
     pos_m (N, 2) m and vel_mps (N, 2) m/s as (east, north); alt_m (N,) m or None (one altitude); pairs:
     `metrics.pairwise` of the same arrays, or None. The relative motion p + v t (of j relative to i) is
@@ -120,7 +121,7 @@ def time_to_los_s(pos_m, vel_mps, r_pz_m: float, alt_m=None, h_pz_m: float = H_P
     if dz_m is not None:
         inside &= dz_m < h_pz_m
     t_s[inside] = 0.0
-    t_s.flat[:: pairs.n + 1] = np.inf
+    t_s.reshape(-1)[slice(None, None, pairs.n + 1) if pairs.self_flat is None else pairs.self_flat] = np.inf
     return t_s
 
 

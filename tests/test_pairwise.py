@@ -92,6 +92,76 @@ def test_subset_is_the_geometry_of_the_subset(scene, seed):
             _assert_same(a, b)
 
 
+def _groups(seed: int, sizes, spread_m: float, layered: bool):
+    """Several skies stacked environment-major, each its own _scene (one over another: they overlap)."""
+    parts = [_scene(seed + g, n, spread_m, layered) for g, n in enumerate(sizes)]
+    stacked = [None if parts[0][k] is None else np.concatenate([p[k] for p in parts]) for k in range(6)]
+    group = np.repeat(np.arange(len(sizes)), sizes)
+    return parts, stacked, group
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.lists(st.sampled_from([0, 1, 2, 3, 5, 8]), min_size=1, max_size=5),
+       st.sampled_from([2000.0, 20000.0]), st.booleans())
+def test_grouped_geometry_gives_each_group_its_own_results(seed, sizes, spread_m, layered):
+    """`pairwise_groups` of stacked skies: every consumer gives each sky what its own `pairwise` gives, to the
+    bit; pairs across skies do not exist (the skies overlap here, so a cross pair would show)."""
+    parts, (pos, vel, alt, heading, cas, desired), group = _groups(seed, sizes, spread_m, layered)
+    pairs = metrics.pairwise_groups(pos, vel, alt, group)
+    cfg = DEFAULT_REWARD_CONFIG
+    starts = np.r_[0, np.cumsum(sizes)]
+    width = max(sizes)
+    assert pairs.d_m.shape == (len(pos), width) and pairs.cols.shape == (len(pos), width)
+
+    los, nmac = metrics.separation_masks(pos, alt, pairs=pairs)
+    t_los = time_to_los_s(pos, vel, cfg.r_pz_m, alt, pairs=pairs)
+    terms = reward(pos, vel, cas, desired, 77.0, alt_m=alt, pairs=pairs)
+    alt_or_zero = np.zeros(len(cas)) if alt is None else alt
+    screens = ((1e9, None), (15000.0, None), (15000.0, 100.0))
+    observed = [features.observe_pairs(pairs, heading, features.ownship_columns(cas, cas - desired), r,
+                                       cfg.r_pz_m, cfg.r_nmac_m, alt_or_zero, v) for r, v in screens]
+    for g, (p, v, a, h, c, d) in enumerate(parts):
+        rows, n = slice(starts[g], starts[g + 1]), sizes[g]
+        own = metrics.pairwise(p, v, a)
+        for grouped, square in ((los, metrics.separation_masks(p, a, pairs=own)[0]),
+                                (nmac, metrics.separation_masks(p, a, pairs=own)[1]),
+                                (t_los, time_to_los_s(p, v, cfg.r_pz_m, a))):
+            _assert_same(np.ascontiguousarray(grouped[rows, :n]), square)
+        assert not los[rows, n:].any() and not nmac[rows, n:].any() and np.isinf(t_los[rows, n:]).all()
+        _assert_same(tuple(x[rows] for x in terms), tuple(reward(p, v, c, d, 77.0, alt_m=a)))
+        for (r, vert), obs in zip(screens, observed, strict=True):
+            alone = features.observe_within(p, v, h, c, d, r, alt_m=np.zeros(n) if a is None else a,
+                                            max_vertical_m=vert)
+            k = alone.mask.shape[1]
+            _assert_same(obs.ownship[rows], alone.ownship)
+            _assert_same(np.ascontiguousarray(obs.intruders[rows, :k]), alone.intruders)
+            _assert_same(np.ascontiguousarray(obs.mask[rows, :k]), alone.mask)
+            _assert_same(np.ascontiguousarray(obs.index[rows, :k]), np.where(alone.mask, alone.index + starts[g], -1))
+            assert not obs.mask[rows, k:].any()
+
+    # The metrics name each sky's own pairs, and a subset is the geometry of what it keeps.
+    callsigns = [f"G{g}AC{k}" for g, n in enumerate(sizes) for k in range(n)]
+    events = metrics.EpisodeMetrics().update(callsigns, pos, alt, cas, desired, pairs=pairs)
+    alone = [metrics.EpisodeMetrics().update(callsigns[starts[g]:starts[g + 1]], p, a, c, d)
+             for g, (p, _, a, _, c, d) in enumerate(parts)]
+    assert events.los_pairs == sorted(x for e in alone for x in e.los_pairs)
+    assert events.nmac_pairs == sorted(x for e in alone for x in e.nmac_pairs)
+    keep = np.random.default_rng(seed).random(len(pos)) < 0.6
+    sub = pairs.subset(keep)
+    direct = metrics.pairwise_groups(pos[keep], vel[keep], None if alt is None else alt[keep], group[keep])
+    for name in ("rel", "d2_m2", "d_m", "dv2_m2ps2", "dz_m", "cols", "self_flat"):
+        a, b = getattr(sub, name), getattr(direct, name)
+        assert (a is None) == (b is None)
+        if a is not None:
+            _assert_same(a, b)
+
+
+def test_grouped_geometry_refuses_unsorted_groups():
+    pos, vel, *_ = _scene(3, 4, 9000.0, False)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        metrics.pairwise_groups(pos, vel, None, [0, 1, 0, 1])
+
+
 def test_shared_arrays_are_read_only():
     pos, vel, alt, *_ = _scene(1, 5, 9000.0, True)
     pairs = metrics.pairwise(pos, vel, alt)
