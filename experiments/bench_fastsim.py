@@ -1,6 +1,6 @@
 """Env-steps per second of the batched training backend against the BlueSky-backed vector env.
 
-    python experiments/bench_fastsim.py                      # 8 fast envs vs 2 BlueSky workers, 2000 s each
+    python experiments/bench_fastsim.py                      # 8, 32 and 128 fast envs vs 2 BlueSky workers, 2000 s each
     python experiments/bench_fastsim.py --horizon 4096 --out bench.json
     python experiments/bench_fastsim.py --skip-bluesky --policy checkpoints/transformer-1/policy.safetensors
 
@@ -74,8 +74,9 @@ class _TimedSteps:
         return out
 
 
-def rollout_share(args) -> dict:
-    """Seconds per step of train.collect and of the backend's step inside it (the run with the fastest step)."""
+def rollout_share(args, n_envs: int) -> dict:
+    """Seconds per step of train.collect and of the backend's step inside it (the run with the fastest step),
+    and the aircraft rows (transitions) per step."""
     import torch
 
     from marl_sa import checkpoint, train
@@ -84,19 +85,21 @@ def rollout_share(args) -> dict:
     model, _, _ = checkpoint.load_policy(args.policy)
     best = None
     for k in range(args.repeats):
-        env = FastVectorEnv(args.fast_envs, args.seed + k, EnvConfig())
+        env = FastVectorEnv(n_envs, args.seed + k, EnvConfig())
         batch = train.collect(env, env.reset(), model, 100, train.Rollout(), [])  # into traffic first
-        timed = _TimedSteps(env)
+        timed, rollout = _TimedSteps(env), train.Rollout()
         t0 = time.perf_counter()
-        train.collect(timed, batch, model, args.horizon, train.Rollout(), [])
-        run_s = dict(step_s=(time.perf_counter() - t0) / args.horizon, env_s=timed.step_s / args.horizon)
+        train.collect(timed, batch, model, args.horizon, rollout, [])
+        run_s = dict(n_envs=n_envs, step_s=(time.perf_counter() - t0) / args.horizon, env_s=timed.step_s / args.horizon,
+                     rows_per_step=sum(len(s["keys"]) for s in rollout.steps) / args.horizon)
         best = run_s if best is None or run_s["step_s"] < best["step_s"] else best
     return best
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--fast-envs", type=int, default=8)
+    parser.add_argument("--fast-envs", type=int, nargs="+", default=[8, 32, 128],
+                        help="fast-backend environment counts to time (default 8 32 128; 8 is the paper's)")
     parser.add_argument("--bluesky-envs", type=int, default=2, help="BlueSky workers (one process each)")
     parser.add_argument("--horizon", type=int, default=2000, help="seconds each environment is stepped")
     parser.add_argument("--seed", type=int, default=0)
@@ -106,20 +109,22 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     parser.add_argument("--policy", default=None, help="also time the trainer's rollout with this policy in the loop")
     args = parser.parse_args(argv)
+    if min(args.fast_envs) < 1 or args.horizon < 1 or args.repeats < 1:
+        parser.error("--fast-envs, --horizon and --repeats must be positive")
 
     config = EnvConfig()
 
-    def fast(n_steps):
-        runs = [run(FastVectorEnv(args.fast_envs, args.seed, config), n_steps, args.seed)
-                for _ in range(args.repeats)]
+    def fast(n_envs, n_steps):
+        runs = [run(FastVectorEnv(n_envs, args.seed, config), n_steps, args.seed) for _ in range(args.repeats)]
         return max(runs, key=lambda r: r["env_steps_per_s"])
 
-    results = {"fast": fast(args.horizon)}
+    results = {f"fast, {e} envs": fast(e, args.horizon) for e in args.fast_envs}
+    first = args.fast_envs[0]
     if not args.skip_bluesky:
         with tempfile.TemporaryDirectory() as tmp, \
                 VectorEnv(args.bluesky_envs, args.seed, config, workdir=args.workdir or tmp) as env:
             results["bluesky"] = run(env, args.horizon, args.seed)
-        results["fast, BlueSky's env-steps"] = fast(results["bluesky"]["env_steps"] // args.fast_envs)
+        results[f"fast, {first} envs, BlueSky's env-steps"] = fast(first, results["bluesky"]["env_steps"] // first)
 
     print(f"CPU cores {os.cpu_count()}, load average {os.getloadavg()[0]:.2f} at the end\n")
     print("| backend | envs | processes | steps | env-steps | wall s | env-steps/s | CPU s | env-steps per CPU s "
@@ -129,30 +134,35 @@ def main(argv=None) -> int:
         print(f"| {name} | {r['n_envs']} | {r['processes']} | {r['steps']} | {r['env_steps']} | {r['wall_s']:.2f} | "
               f"{r['env_steps_per_s']:.0f} | {r['cpu_s']:.2f} | {r['env_steps_per_cpu_s']:.0f} | "
               f"{r['rows_per_env_step']:.2f} |")
-    fast = results["fast"]["env_steps_per_s"]
     if "bluesky" in results:
         blue = results["bluesky"]["env_steps_per_s"]
-        results["ratio"] = fast / blue
-        results["ratio_same_env_steps"] = results["fast, BlueSky's env-steps"]["env_steps_per_s"] / blue
-        results["ratio_cpu"] = results["fast"]["env_steps_per_cpu_s"] / results["bluesky"]["env_steps_per_cpu_s"]
-        print(f"\nfast / BlueSky, env-steps/s: {results['ratio']:.1f} x over the same horizon, "
-              f"{results['ratio_same_env_steps']:.1f} x over the same env-steps (target >= 50 x); "
-              f"per CPU second: {results['ratio_cpu']:.1f} x (BlueSky's workers run on {args.bluesky_envs} cores "
-              f"at once, the fast backend on one)")
-    projected_s = PAPER_ENV_STEPS / fast
+        print()
+        for e in args.fast_envs:
+            r = results[f"fast, {e} envs"]
+            r["ratio"] = r["env_steps_per_s"] / blue
+            r["ratio_cpu"] = r["env_steps_per_cpu_s"] / results["bluesky"]["env_steps_per_cpu_s"]
+            print(f"fast ({e} envs) / BlueSky ({args.bluesky_envs} workers), env-steps/s: {r['ratio']:.1f} x "
+                  f"(target >= 50 x); per CPU second: {r['ratio_cpu']:.1f} x")
+        same = results[f"fast, {first} envs, BlueSky's env-steps"]["env_steps_per_s"] / blue
+        results["ratio_same_env_steps"] = same
+        print(f"fast ({first} envs) over BlueSky's env-steps (the same traffic per env-step): {same:.1f} x "
+              f"(BlueSky's workers run on {args.bluesky_envs} cores at once, the fast backend on one)")
+    rate = results[f"fast, {first} envs"]
+    projected_s = PAPER_ENV_STEPS / rate["env_steps_per_s"]
     results["paper_rollout_projected_s"] = projected_s
-    results["paper_rollout_projected_cpu_s"] = PAPER_ENV_STEPS / results["fast"]["env_steps_per_cpu_s"]
     line = (f"paper's rollout, 200 x 8 x 4096 s = {PAPER_ENV_STEPS:,} env-steps: {projected_s / 60:.1f} min "
-            f"with the fast backend ({results['paper_rollout_projected_cpu_s'] / 60:.1f} min on a core of its own)")
+            f"with the fast backend at {first} envs")
     if "bluesky" in results:
-        line += f", {PAPER_ENV_STEPS / blue / 3600:.1f} h with BlueSky"
+        line += f", {PAPER_ENV_STEPS / results['bluesky']['env_steps_per_s'] / 3600:.1f} h with BlueSky"
     print(line + " (environment only; the policy's forward pass is separate)")
     if args.policy:
-        results["rollout"] = rollout_share(args)
-        r = results["rollout"]
-        print(f"trainer's rollout (train.collect, {args.fast_envs} fast envs, {args.policy} in the loop, 1 torch "
-              f"thread): {1e3 * r['step_s']:.2f} ms per step, of which the backend's step {1e3 * r['env_s']:.2f} ms "
-              f"({100 * r['env_s'] / r['step_s']:.0f}%; best of {args.repeats})")
+        print(f"\ntrainer's rollout (train.collect, {args.policy} in the loop, 1 torch thread, best of {args.repeats}):")
+        print("| envs | ms per step | of which the backend's step | transitions per step | us per transition |")
+        print("| --- | --- | --- | --- | --- |")
+        for e in args.fast_envs:
+            r = results[f"rollout, {e} envs"] = rollout_share(args, e)
+            print(f"| {e} | {1e3 * r['step_s']:.2f} | {1e3 * r['env_s']:.2f} ({100 * r['env_s'] / r['step_s']:.0f}%) | "
+                  f"{r['rows_per_step']:.1f} | {1e6 * r['step_s'] / r['rows_per_step']:.1f} |")
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(results, fh, indent=2)
