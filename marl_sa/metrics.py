@@ -269,7 +269,10 @@ def _grouped(state: np.ndarray, alt: np.ndarray | None, group: np.ndarray) -> Pa
 
 
 _PAD_REL = np.array([[PAD_DISTANCE_M], [0.0], [0.0], [0.0]])  # dx, dy, dvx, dvy of a padding entry
-_LAYOUTS: dict[bytes, tuple] = {}  # the index arrays of a group layout: it changes only when traffic does
+# The index arrays of recent group layouts: a layout changes only when an aircraft enters or leaves a sky, so
+# at a few environments most seconds reuse the last one; 64 of them stay under a few MB at a thousand aircraft.
+_LAYOUTS: dict[bytes, tuple] = {}
+_MAX_LAYOUTS = 64
 
 
 def _group_layout(group: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray]:
@@ -289,7 +292,7 @@ def _group_layout(group: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, np.n
     cols[pad] = -1
     self_flat = np.arange(n) * width + (np.arange(n) - first)
     layout = (_read_only(cols), _read_only(pad), bool(pad.any()), _read_only(self_flat))
-    if len(_LAYOUTS) >= 4096:
+    if len(_LAYOUTS) >= _MAX_LAYOUTS:
         _LAYOUTS.clear()
     _LAYOUTS[key] = layout
     return layout
