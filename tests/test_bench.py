@@ -1,4 +1,4 @@
-"""`python -m marl_sa.bench env` end to end, in a subprocess with a tiny budget: every row measured."""
+"""The benchmarks end to end, in subprocesses with tiny budgets: every row measured."""
 
 import json
 import subprocess
@@ -36,3 +36,20 @@ def test_env_bench_measures_every_row(bluesky_workdir, tmp_path):
     table = [line for line in res.stdout.splitlines() if line.startswith("| ")]
     assert len(table) == 2 + len(kinds)  # header, rule, one row per measurement
     assert "SeparationEnv.step_arrays, 2 processes side by side" in res.stdout
+
+
+def test_fastsim_bench_measures_every_environment_count(tmp_path):
+    """experiments/bench_fastsim.py with the fast backend only (no BlueSky): one row and rate per count."""
+    out = tmp_path / "bench.json"
+    res = subprocess.run([sys.executable, "experiments/bench_fastsim.py", "--skip-bluesky", "--fast-envs", "2", "5",
+                          "--horizon", "30", "--repeats", "1", "--out", str(out)],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads(out.read_text())
+    for n_envs in (2, 5):
+        row = data[f"fast, {n_envs} envs"]
+        assert row["n_envs"] == n_envs and row["env_steps"] == 30 * n_envs and row["env_steps_per_s"] > 0
+    assert "| fast, 5 envs | 5 | 1 | 30 | 150 |" in res.stdout
+    bad = subprocess.run([sys.executable, "experiments/bench_fastsim.py", "--skip-bluesky", "--fast-envs", "0"],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "must be positive" in bad.stderr
