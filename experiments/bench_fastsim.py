@@ -156,7 +156,8 @@ def main(argv=None) -> int:
         line += f", {PAPER_ENV_STEPS / results['bluesky']['env_steps_per_s'] / 3600:.1f} h with BlueSky"
     print(line + " (environment only; the policy's forward pass is separate)")
     if args.policy:
-        print(f"\ntrainer's rollout (train.collect, {args.policy} in the loop, 1 torch thread, best of {args.repeats}):")
+        print(f"\ntrainer's rollout (train.collect, {args.policy} in the loop, 1 torch thread, "
+              f"best of {args.repeats}):")
         print("| envs | ms per step | of which the backend's step | transitions per step | us per transition |")
         print("| --- | --- | --- | --- | --- |")
         for e in args.fast_envs:
