@@ -40,6 +40,7 @@ from marl_sa.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
 
 EXIT_OK, EXIT_USAGE = 0, 2
 EMA_ALPHA = 0.05  # the paper's smoothing of its training curves
+PAPER_ROLLOUT = (8, 4096)  # environments x seconds per update, the trainer's defaults
 GIF_FRAMES = 120
 GIF_TRAIL_S = 300.0
 
@@ -377,7 +378,7 @@ _SEED_SUFFIX = re.compile(r"-s\d+$")
 
 def configuration(run_dir: Path) -> tuple[str, str]:
     """(key, label) of a run: its config.json policy, layers, training backend, ownship feature, reward
-    weights and starting weights, else the folder name minus -s<seed>. Runs of one key are seeds of one
+    weights, starting weights and rollout shape, else the folder name minus -s<seed>. Runs of one key are seeds of one
     configuration; runs that differ in any of these are not."""
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():
@@ -398,6 +399,9 @@ def configuration(run_dir: Path) -> tuple[str, str]:
                     key, label = f"{key}+{name}={cfg[name]:g}", f"{label}, {name} {cfg[name]:g}"
             if cfg.get("init_from"):
                 key, label = f"{key}<{cfg['init_from']}", f"{label}, from {cfg['init_from']}"
+            shape = (cfg.get("envs"), cfg.get("horizon"))
+            if None not in shape and shape != PAPER_ROLLOUT:  # the same env-seconds cut another way still differ
+                key, label = f"{key}/{shape[0]}x{shape[1]}", f"{label}, {shape[0]} envs x {shape[1]} s"
             return key, label
         except (ValueError, KeyError, TypeError):
             pass

@@ -133,6 +133,11 @@ def test_ema_and_configurations(tmp_path):
     assert key.startswith("transformer-2@fast+signed+alpha_conflict=0.5<")
     assert label == ("2-layer transformer, fast backend, signed speed deviation, alpha_conflict 0.5, "
                      "from checkpoints/transformer-1/policy")
+    # And runs whose updates cut the env-seconds into other environments x seconds.
+    (a / "config.json").write_text(json.dumps(dict(cfg, envs=64, horizon=512)))
+    assert plots.configuration(a) == ("transformer-2/64x512", "2-layer transformer, 64 envs x 512 s")
+    (a / "config.json").write_text(json.dumps(dict(cfg, envs=8, horizon=4096)))
+    assert plots.configuration(a) == ("transformer-2", "2-layer transformer")
 
 
 def test_training_curves_png(tmp_path):
