@@ -165,11 +165,7 @@ class PairGeometry:
     def partners(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(i, j) rows of the pairs set in ``mask`` (N, N) or (N, C) of this geometry, each unordered pair
         once with i < j, in row-major order."""
-        flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
-        rows = flat // max(mask.shape[1], 1)
-        cols = flat - rows * mask.shape[1] if self.cols is None else self.cols.reshape(-1)[flat]
-        first = rows < cols
-        return rows[first], cols[first]
+        return _partners(mask, self.cols)
 
     def separation_masks(self, r_pz_m: float, r_nmac_m: float, h_pz_m: float, h_nmac_m: float,
                          alt_m=None) -> tuple[np.ndarray, np.ndarray]:
@@ -305,18 +301,22 @@ class StepEvents(NamedTuple):
     nmac_pairs: list[tuple[str, str]]
 
 
+def _partners(mask: np.ndarray, cols_of: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """`PairGeometry.partners` of a square mask (cols_of None) or a grouped one (its geometry's cols)."""
+    flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
+    if flat.size == 0:  # most seconds
+        return flat, flat
+    rows = flat // mask.shape[1]
+    cols = flat - rows * mask.shape[1] if cols_of is None else cols_of.reshape(-1)[flat]
+    first = rows < cols  # each unordered pair once (the mask is symmetric)
+    return rows[first], cols[first]
+
+
 def _callsign_pairs(callsigns: Sequence[str], mask: np.ndarray,
                     pairs: PairGeometry | None = None) -> list[tuple[str, str]]:
-    if pairs is not None and pairs.cols is not None:  # a grouped geometry's (N, C) masks
-        rows, cols = pairs.partners(mask)
-        if rows.size == 0:
-            return []
-    else:
-        flat = mask.ravel().nonzero()[0]  # faster than 2-D nonzero
-        if flat.size == 0:  # most seconds
-            return []
-        rows, cols = np.divmod(flat, max(len(callsigns), 1))
-        rows, cols = rows[rows < cols], cols[rows < cols]  # each unordered pair once (the mask is symmetric)
+    rows, cols = _partners(mask, None if pairs is None else pairs.cols)
+    if rows.size == 0:
+        return []
     return sorted(tuple(sorted((callsigns[i], callsigns[j]))) for i, j in zip(rows, cols, strict=True))
 
 
