@@ -69,7 +69,8 @@ def _masks(
     if dz_m is not None:
         los &= dz_m < h_pz_m
         nmac &= dz_m < h_nmac_m
-    # The diagonal by a strided view: cheaper than np.fill_diagonal or .flat for a few aircraft.
+    # The self entries: the square form's diagonal by a strided view (cheaper than np.fill_diagonal or .flat for
+    # a few aircraft), a grouped form's by their flat indices.
     where = slice(None, None, los.shape[0] + 1) if self_flat is None else self_flat
     los.reshape(-1)[where] = False
     nmac.reshape(-1)[where] = False
@@ -158,8 +159,7 @@ class PairGeometry:
             if self.cols is None:
                 self.dz_m = _read_only(_vertical_distance_m(alt_m, self.n))
             else:
-                alt = np.append(np.asarray(alt_m, dtype=np.float64).reshape(-1), 0.0)  # index -1: padding
-                self.dz_m = _read_only(np.abs(alt[self.cols] - alt[:-1, None]))
+                self.dz_m = _read_only(_grouped_vertical_m(np.asarray(alt_m, dtype=np.float64).reshape(-1), self.cols))
         return self.dz_m
 
     def partners(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -255,13 +255,15 @@ def _grouped(state: np.ndarray, alt: np.ndarray | None, group: np.ndarray) -> Pa
     rel = state[:, cols] - state[:, :, None]
     if pad_any:
         rel[:, pad] = _PAD_REL
-    dz_m = None
-    if alt is not None:
-        dz_m = np.abs(np.append(alt, 0.0)[cols] - alt[:, None])
-    geometry = PairGeometry(rel, dz_m)
+    geometry = PairGeometry(rel, None if alt is None else _grouped_vertical_m(alt, cols))
     geometry.cols, geometry.self_flat = cols, self_flat
     geometry._group_inputs = (state, alt, group)
     return geometry
+
+
+def _grouped_vertical_m(alt: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """|alt_i - alt_j| (N, C) of a grouped geometry from alt (N,) m; padding entries (cols -1) read 0 m."""
+    return np.abs(np.append(alt, 0.0)[cols] - alt[:, None])
 
 
 _PAD_REL = np.array([[PAD_DISTANCE_M], [0.0], [0.0], [0.0]])  # dx, dy, dvx, dvy of a padding entry
