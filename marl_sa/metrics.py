@@ -16,6 +16,7 @@ import numpy as np
 from marl_sa.units import H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
 
 ADHERENCE_TOL_MPS = 10.0 * KT_TO_MPS  # |cas - desired| within 10 kt counts as adhering to the desired speed
+HOVER_CAS_MPS = 5.0 * KT_TO_MPS  # below 5 kt CAS an aircraft counts as hovering (one advisory step from 0)
 
 # Causes of removal that every row reports, 0 when none happened, so tables of runs line up.
 STANDARD_REMOVAL_CAUSES = ("destination", "eta", "nmac")

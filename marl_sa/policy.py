@@ -102,6 +102,9 @@ class ActorCritic(nn.Module):
     """Common interface: `forward` gives logits and values, `act` samples / scores actions."""
 
     cfg: PolicyConfig
+    # True while the PPO update trains the critic on a detached encoder output (PPOConfig.critic_grad
+    # "detach"): the values are the same numbers, only the value loss no longer reaches the encoder.
+    detach_critic: bool = False
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -309,7 +312,7 @@ class TransformerPolicy(ActorCritic):
         self, ownship: torch.Tensor, intruders: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         cls = self.encode(ownship, intruders, mask)
-        return self.policy_head(cls), self.value_head(cls).squeeze(-1)
+        return self.policy_head(cls), self.value_head(cls.detach() if self.detach_critic else cls).squeeze(-1)
 
 
 class AttentionPolicy(ActorCritic):
@@ -345,7 +348,7 @@ class AttentionPolicy(ActorCritic):
         alpha = torch.softmax(e, dim=-1) * mask  # padded weights exactly 0; an empty row all 0
         context = torch.bmm(alpha.unsqueeze(1), h_j).squeeze(1)  # [B, d]
         z = self.trunk(torch.cat([h_o, context], dim=-1))
-        return self.policy_head(z), self.value_head(z).squeeze(-1)
+        return self.policy_head(z), self.value_head(z.detach() if self.detach_critic else z).squeeze(-1)
 
 
 def make_policy(cfg: PolicyConfig) -> ActorCritic:

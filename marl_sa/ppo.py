@@ -22,6 +22,9 @@ import numpy as np
 import torch
 from torch import nn
 
+CRITIC_GRADS = ("shared", "separate_clip", "detach")
+LR_SCHEDULES = ("constant", "linear")
+
 
 @dataclass
 class PPOConfig:
@@ -47,10 +50,31 @@ class PPOConfig:
     # gradient (and its per-minibatch advantage normalisation) is not an unbiased sample of the rollout's.
     # Cheaper (little padding), but different sampling semantics, hence off by default.
     bucket_by_intruders: bool = False
+    # The choices below the paper leaves open (experiments/results/open_choices.md); the defaults are the
+    # readings this project started from.
+    # The other reading of "batch size 128": each epoch cut into this many minibatches (0: off, minibatches
+    # of minibatch_size transitions).
+    num_minibatches: int = 0
+    # Value targets normalised by running statistics of the lambda-returns (MAPPO's ValueNorm): the value
+    # head predicts (V - mean) / std, so value clipping's 0.2 and the value loss are on a unit scale instead
+    # of returns of about 100.
+    value_norm: bool = False
+    # How the actor and critic share the encoder's gradient: "shared" (one loss, one norm clip: the paper's
+    # network as read), "separate_clip" (the policy and the value loss clipped to max_grad_norm each, then
+    # added), "detach" (the value head reads a detached [CLS]: only the policy loss trains the encoder).
+    critic_grad: str = "shared"
+    # "constant", or "linear": annealed from lr to 0 over the run's updates (CleanRL's anneal_lr).
+    lr_schedule: str = "constant"
 
     def __post_init__(self) -> None:
         if self.minibatch_size < 1 or self.epochs < 1:
             raise ValueError(f"minibatch_size and epochs must be >= 1, got {self.minibatch_size}, {self.epochs}")
+        if self.num_minibatches < 0:
+            raise ValueError(f"num_minibatches must be >= 0 (0: use minibatch_size), got {self.num_minibatches}")
+        if self.critic_grad not in CRITIC_GRADS:
+            raise ValueError(f"critic_grad must be one of {CRITIC_GRADS}, got {self.critic_grad!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}")
         # A learning rate or coefficient of 0 switches its part off (a test's frozen run); below 0 or not
@@ -159,6 +183,23 @@ def ppo_loss(
     stats (detached 0-d tensors): loss, policy_loss, value_loss, entropy, approx_kl
     (mean((r - 1) - log r), Schulman's low-variance estimator), clip_fraction (share with |r - 1| > eps).
     """
+    policy_part, value_part, stats = ppo_loss_parts(new_log_prob, old_log_prob, advantages, new_values, old_values,
+                                                    returns, entropy, cfg)
+    return policy_part + value_part, stats
+
+
+def ppo_loss_parts(
+    new_log_prob: torch.Tensor,
+    old_log_prob: torch.Tensor,
+    advantages: torch.Tensor,
+    new_values: torch.Tensor,
+    old_values: torch.Tensor,
+    returns: torch.Tensor,
+    entropy: torch.Tensor,
+    cfg: PPOConfig,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """`ppo_loss` as its actor part (policy_loss - ent_coef * entropy), its critic part (vf_coef *
+    value_loss) and the stats: the parts apart, for a gradient clipped per part (critic_grad)."""
     n = new_log_prob.shape
     for name, x in (
         ("old_log_prob", old_log_prob),
@@ -183,17 +224,18 @@ def ppo_loss(
     else:
         value_loss = 0.5 * value_err.mean()
     entropy_mean = entropy.mean()
-    loss = policy_loss - cfg.ent_coef * entropy_mean + cfg.vf_coef * value_loss
+    policy_part = policy_loss - cfg.ent_coef * entropy_mean
+    value_part = cfg.vf_coef * value_loss
     with torch.no_grad():
         stats = {
-            "loss": loss.detach(),
+            "loss": (policy_part + value_part).detach(),
             "policy_loss": policy_loss.detach(),
             "value_loss": value_loss.detach(),
             "entropy": entropy_mean.detach(),
             "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
             "clip_fraction": ((ratio - 1.0).abs() > cfg.clip).float().mean(),
         }
-    return loss, stats
+    return policy_part, value_part, stats
 
 
 # -------------------------------------------------------------------------------------- the update
@@ -255,15 +297,16 @@ def _check_batch(batch: RolloutBatch) -> None:
 def _minibatches(n_intruders: torch.Tensor, cfg: PPOConfig, generator: torch.Generator) -> list[torch.Tensor]:
     """One epoch's minibatch index tensors: a shuffle cut into chunks (the last may be short)."""
     t = n_intruders.shape[0]
+    size = cfg.minibatch_size if cfg.num_minibatches == 0 else max(1, math.ceil(t / cfg.num_minibatches))
     order = torch.randperm(t, generator=generator)
     if cfg.bucket_by_intruders:
         # Sort the shuffle by intruder count (stable: random order within a count), cut it into
         # minibatches of neighbouring counts, then visit those in random order.
         order = order[torch.sort(n_intruders[order], stable=True).indices]
-        chunks = list(order.split(cfg.minibatch_size))
+        chunks = list(order.split(size))
         visit = torch.randperm(len(chunks), generator=generator).tolist()
         return [chunks[i] for i in visit]
-    return list(order.split(cfg.minibatch_size))
+    return list(order.split(size))
 
 
 def ppo_update(
@@ -303,51 +346,79 @@ def ppo_update(
 
     model.train()
     history: list[dict[str, torch.Tensor]] = []
-    for epoch in range(cfg.epochs):
-        chunks = _minibatches(batch.n_intruders.long(), cfg, generator)
-        for i, idx in enumerate(chunks):
-            k_mb = int(prefix.index_select(0, idx).max())
-            _, new_log_prob, entropy, new_values = model.act(
-                ownship.index_select(0, idx),
-                intruders[:, :k_mb].index_select(0, idx),
-                mask[:, :k_mb].index_select(0, idx),
-                action=actions.index_select(0, idx),
-            )
-            loss, stats = ppo_loss(
-                new_log_prob,
-                old_log_probs.index_select(0, idx),
-                advantages.index_select(0, idx),
-                new_values,
-                old_values.index_select(0, idx),
-                returns.index_select(0, idx),
-                entropy,
-                cfg,
-            )
-            where = f"epoch {epoch + 1}/{cfg.epochs}, minibatch {i + 1}/{len(chunks)}"
-            if not bool(torch.isfinite(loss)):
-                parts = ", ".join(f"{k}={float(v):.4g}" for k, v in stats.items())
-                raise NonFiniteLossError(
-                    f"non-finite PPO loss at {where} ({parts}); its step was not taken ({len(history)} "
-                    "earlier steps of this update were, all finite). The inputs were finite, so the network "
-                    "produced it: lower the learning rate or check for exploding weights."
+    detach_before = model.detach_critic
+    model.detach_critic = cfg.critic_grad == "detach"
+    try:
+        for epoch in range(cfg.epochs):
+            chunks = _minibatches(batch.n_intruders.long(), cfg, generator)
+            for i, idx in enumerate(chunks):
+                k_mb = int(prefix.index_select(0, idx).max())
+                _, new_log_prob, entropy, new_values = model.act(
+                    ownship.index_select(0, idx),
+                    intruders[:, :k_mb].index_select(0, idx),
+                    mask[:, :k_mb].index_select(0, idx),
+                    action=actions.index_select(0, idx),
                 )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-            if not bool(torch.isfinite(grad_norm)):
+                policy_part, value_part, stats = ppo_loss_parts(
+                    new_log_prob,
+                    old_log_probs.index_select(0, idx),
+                    advantages.index_select(0, idx),
+                    new_values,
+                    old_values.index_select(0, idx),
+                    returns.index_select(0, idx),
+                    entropy,
+                    cfg,
+                )
+                loss = policy_part + value_part
+                where = f"epoch {epoch + 1}/{cfg.epochs}, minibatch {i + 1}/{len(chunks)}"
+                if not bool(torch.isfinite(loss)):
+                    parts = ", ".join(f"{k}={float(v):.4g}" for k, v in stats.items())
+                    raise NonFiniteLossError(
+                        f"non-finite PPO loss at {where} ({parts}); its step was not taken ({len(history)} "
+                        "earlier steps of this update were, all finite). The inputs were finite, so the network "
+                        "produced it: lower the learning rate or check for exploding weights."
+                    )
                 optimizer.zero_grad(set_to_none=True)
-                raise NonFiniteLossError(
-                    f"non-finite gradient norm at {where} (loss {float(loss.detach()):.4g}); its step was not "
-                    f"taken ({len(history)} earlier steps of this update were, all finite)."
-                )
-            optimizer.step()
-            stats["grad_norm"] = grad_norm.detach()
-            history.append(stats)
+                if cfg.critic_grad == "separate_clip":
+                    grad_norm = _separately_clipped(params, policy_part, value_part, cfg.max_grad_norm, stats)
+                else:
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+                if not bool(torch.isfinite(grad_norm)):
+                    optimizer.zero_grad(set_to_none=True)
+                    raise NonFiniteLossError(
+                        f"non-finite gradient norm at {where} (loss {float(loss.detach()):.4g}); its step was not "
+                        f"taken ({len(history)} earlier steps of this update were, all finite)."
+                    )
+                optimizer.step()
+                stats["grad_norm"] = grad_norm.detach()
+                history.append(stats)
+    finally:
+        model.detach_critic = detach_before
 
     out: dict[str, Any] = {k: float(torch.stack([h[k] for h in history]).mean()) for k in history[0]}
     out["n_minibatches"] = len(history)
     out["explained_variance"] = explained_variance(old_values, returns)
     return out
+
+
+def _separately_clipped(params: list[nn.Parameter], policy_part: torch.Tensor, value_part: torch.Tensor,
+                        max_norm: float, stats: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Set each parameter's .grad to the actor part's gradient plus the critic part's, each scaled to a
+    global norm of at most max_norm; records both pre-clip norms in stats; returns their sum's norm."""
+    g_pi = torch.autograd.grad(policy_part, params, retain_graph=True, allow_unused=True)
+    g_v = torch.autograd.grad(value_part, params, allow_unused=True)
+    g_pi = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_pi, strict=True)]
+    g_v = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_v, strict=True)]
+    norms = []
+    for grads in (g_pi, g_v):
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        torch._foreach_mul_(grads, torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        norms.append(norm)
+    stats["grad_norm_policy"], stats["grad_norm_value"] = norms[0].detach(), norms[1].detach()
+    for p, a, b in zip(params, g_pi, g_v, strict=True):
+        p.grad = a + b
+    return torch.linalg.vector_norm(torch.stack(norms))
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
@@ -356,3 +427,52 @@ def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
     if var == 0.0:
         return math.nan
     return 1.0 - float((target - predicted).var(unbiased=False)) / var
+
+
+# ------------------------------------------------------------------------------- value normalisation
+
+
+@dataclass
+class ValueNormalizer:
+    """Running mean and standard deviation of the value targets (PPOConfig.value_norm), MAPPO's ValueNorm.
+
+    The value head predicts normalised values v; the trainer reads V = mean + std * v for GAE and trains the
+    head on (R - mean) / std. The statistics are a debiased exponential average over updates with weight
+    `beta` on the past, so they follow the returns as the policy improves (a cumulative mean would lag
+    behind returns that rise from 0 to about 80 over a run). JSON-able for the checkpoint.
+    """
+
+    beta: float = 0.9
+    mean_acc: float = 0.0  # the averages' accumulators, before debiasing
+    sq_acc: float = 0.0
+    weight: float = 0.0  # 1 - beta^(updates seen): the debiasing term
+    min_std: float = 1e-2
+
+    def update(self, returns: np.ndarray | torch.Tensor) -> None:
+        r = _to_numpy(returns).astype(np.float64)
+        if r.size == 0:
+            return
+        self.mean_acc = self.beta * self.mean_acc + (1.0 - self.beta) * float(r.mean())
+        self.sq_acc = self.beta * self.sq_acc + (1.0 - self.beta) * float(np.square(r).mean())
+        self.weight = self.beta * self.weight + (1.0 - self.beta)
+
+    @property
+    def mean(self) -> float:
+        return self.mean_acc / self.weight if self.weight > 0.0 else 0.0
+
+    @property
+    def std(self) -> float:
+        if self.weight <= 0.0:
+            return 1.0
+        var = self.sq_acc / self.weight - self.mean**2
+        return max(math.sqrt(max(var, 0.0)), self.min_std)
+
+    def normalize(self, x):
+        return (x - self.mean) / self.std
+
+    def denormalize(self, x):
+        return x * self.std + self.mean
+
+    def to_dict(self) -> dict[str, float]:
+        return {"beta": self.beta, "mean_acc": self.mean_acc, "sq_acc": self.sq_acc, "weight": self.weight,
+                "min_std": self.min_std}

@@ -30,23 +30,24 @@ import torch
 from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
-from marl_sa.metrics import ADHERENCE_TOL_MPS
+from marl_sa.metrics import ADHERENCE_TOL_MPS, HOVER_CAS_MPS
 from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
-from marl_sa.ppo import PPOConfig, RolloutBatch, gae, make_optimizer, ppo_update
+from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
 
 # The reward an aircraft gets in NMAC, and nowhere else: counting it counts NMAC aircraft in the rollout.
 NMAC_REWARD = -DEFAULT_REWARD_CONFIG.nmac_penalty
-REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig fields a run may set
+REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig weights a run may set
+REWARD_FIELDS = (*REWARD_WEIGHTS, "lookahead_s")  # and the look-ahead L
 METRIC_COLUMNS = (
     "update", "env_steps", "transitions", "lambda_return", "mean_reward", "entropy", "policy_loss",
     "value_loss", "approx_kl", "clip_fraction", "episodes", "nmacs", "los_s", "speed_adherence",
-    "env_steps_per_s", "rollout_s", "update_s",
+    "env_steps_per_s", "rollout_s", "update_s", "hover_share", "explained_variance", "grad_norm", "lr",
 )
 # What a resumed run must be given as it was started with: the rest (updates, threads, compile, where env 0
 # runs) may change between the parts of a run.
 RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
-                *REWARD_WEIGHTS, "ppo")
+                *REWARD_FIELDS, "ppo")
 
 
 @dataclass
@@ -74,6 +75,7 @@ class Args:
     alpha_v: float = DEFAULT_REWARD_CONFIG.alpha_v
     alpha_conflict: float = DEFAULT_REWARD_CONFIG.alpha_conflict
     alpha_los: float = DEFAULT_REWARD_CONFIG.alpha_los
+    lookahead_s: float = DEFAULT_REWARD_CONFIG.lookahead_s  # L, the conflict look-ahead (the paper gives none)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def to_dict(self) -> dict:
@@ -111,6 +113,8 @@ def parse_args(argv=None) -> Args:
     for name in REWARD_WEIGHTS:
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(Args, name),
                        help=f"reward weight {name} (default {getattr(Args, name)}; see marl_sa/reward.py)")
+    p.add_argument("--lookahead-s", type=float, default=Args.lookahead_s,
+                   help=f"the reward's conflict look-ahead L in s (default {Args.lookahead_s}; the paper gives none)")
     p.add_argument("--init-from", default=None, metavar="POLICY",
                    help="initialise the weights from this policy (safetensors + JSON pair, same kind and "
                         "layers; its ownship-feature setting may differ) with a fresh optimiser")
@@ -133,10 +137,12 @@ def parse_args(argv=None) -> Args:
                 env_in_process=ns.env_in_process,
                 threads=ns.threads, compile=ns.compile, signed_speed_deviation=ns.signed_speed_deviation,
                 init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
-                alpha_los=ns.alpha_los, ppo=ppo)
+                alpha_los=ns.alpha_los, lookahead_s=ns.lookahead_s, ppo=ppo)
     for name in REWARD_WEIGHTS:
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0.0):
             p.error(f"--{name.replace('_', '-')} must be a finite number >= 0")
+    if not (math.isfinite(args.lookahead_s) and args.lookahead_s > 0.0):
+        p.error("--lookahead-s must be a finite number of seconds > 0")
     if args.init_from is not None and args.resume:
         p.error("--init-from starts a run; --resume continues one: give one of them")
     for name in ("updates", "envs", "horizon", "layers", "threads"):
@@ -287,12 +293,13 @@ class Rollout:
             nmacs=int((cat["rewards"] <= NMAC_REWARD).sum()) // 2,
             los_s=los_rows / 2.0,  # each pair is seen by both aircraft
             speed_adherence=float((np.abs(ownship[:, 1]) <= ADHERENCE_TOL_MPS).mean()) if n_total else math.nan,
+            hover_share=float((ownship[:, 0] < HOVER_CAS_MPS).mean()) if n_total else math.nan,
         )
         return batch, stats
 
 
 def make_vector_env(args: Args, seed: int):
-    reward_cfg = replace(DEFAULT_REWARD_CONFIG, **{name: getattr(args, name) for name in REWARD_WEIGHTS})
+    reward_cfg = replace(DEFAULT_REWARD_CONFIG, **{name: getattr(args, name) for name in REWARD_FIELDS})
     config = EnvConfig(case=args.case, controller=ControllerConfig(reward=reward_cfg))
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
@@ -309,7 +316,10 @@ def make_vector_env(args: Args, seed: int):
     raise ValueError(f"unknown backend {args.backend!r}")
 
 
-def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list) -> object:
+def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list,
+            vnorm: ValueNormalizer | None = None) -> object:
+    """Step `vec` for `horizon` seconds; the values stored are V in return units (`vnorm` denormalises the
+    value head's output when the run normalises its value targets)."""
     for _ in range(horizon):
         with torch.inference_mode():
             action, log_prob, _, value = model.act(torch.from_numpy(batch.ownship),
@@ -317,20 +327,36 @@ def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list) -
                                                    torch.from_numpy(batch.mask))
         actions = action.numpy()
         out = vec.step(actions)
-        rollout.add(batch, actions, log_prob.numpy(), value.numpy(), out.rewards, out.terminated,
-                    out.truncated, final_values(model, out.final) if out.truncated.any() else None)
+        values = value.numpy() if vnorm is None else vnorm.denormalize(value.numpy().astype(np.float64))
+        rollout.add(batch, actions, log_prob.numpy(), values, out.rewards, out.terminated,
+                    out.truncated, final_values(model, out.final, vnorm) if out.truncated.any() else None)
         episodes.extend(out.episodes)
         batch = out.batch
     return batch
 
 
-def final_values(model, batch) -> np.ndarray:
+def final_values(model, batch, vnorm: ValueNormalizer | None = None) -> np.ndarray:
     if not len(batch.callsigns):
         return np.zeros(0)
     with torch.inference_mode():
         _, value = model(torch.from_numpy(batch.ownship), torch.from_numpy(batch.intruders),
                          torch.from_numpy(batch.mask))
-    return value.numpy()
+    return value.numpy() if vnorm is None else vnorm.denormalize(value.numpy().astype(np.float64))
+
+
+def normalized_targets(batch: RolloutBatch, vnorm: ValueNormalizer) -> RolloutBatch:
+    """The batch with its old values back in the value head's units and its returns normalised by the
+    statistics updated with this rollout's returns (MAPPO: the head is clipped around its own old output)."""
+    old_head = vnorm.normalize(batch.values.double())
+    vnorm.update(batch.returns)
+    return batch._replace(values=old_head.float(), returns=vnorm.normalize(batch.returns.double()).float())
+
+
+def learning_rate(ppo: PPOConfig, update: int, updates: int) -> float:
+    """The learning rate of update `update` (0-based) of `updates`: constant, or annealed linearly to 0."""
+    if ppo.lr_schedule == "linear":
+        return ppo.lr * (1.0 - update / updates)
+    return ppo.lr
 
 
 # --- the run ------------------------------------------------------------------------------------------------
@@ -355,6 +381,7 @@ def train(args: Args) -> Path:
     if args.compile:
         compile_encoder(model)
     generator = torch.Generator().manual_seed(args.seed)
+    vnorm = ValueNormalizer() if args.ppo.value_norm else None
     start = 0
     if args.resume:
         if not ckpt.with_suffix(".safetensors").exists():
@@ -365,6 +392,10 @@ def train(args: Args) -> Path:
         except checkpoint.CheckpointError as err:
             raise SystemExit(f"--resume: {err}") from err
         start = int(extra["update"])
+        if vnorm is not None:
+            if "value_norm" not in extra:
+                raise SystemExit(f"--resume: {ckpt} holds no value-normalisation statistics for this --value-norm run")
+            vnorm = ValueNormalizer(**extra["value_norm"])
         print(f"resuming {out} after update {start}", file=sys.stderr)
 
     # New traffic after a resume: the episodes in flight when the run stopped are not recoverable. Built before
@@ -399,10 +430,15 @@ def train(args: Args) -> Path:
             t0 = time.perf_counter()
             rollout, episodes = Rollout(), []
             model.eval()
-            batch = collect(vec, batch, model, args.horizon, rollout, episodes)
+            batch = collect(vec, batch, model, args.horizon, rollout, episodes, vnorm)
             rb, stats = rollout.build(
                 list(zip(batch.env_index.tolist(), batch.episode.tolist(), batch.callsigns, strict=True)),
-                final_values(model, batch), args.ppo)
+                final_values(model, batch, vnorm), args.ppo)
+            if vnorm is not None:
+                rb = normalized_targets(rb, vnorm)
+            lr = learning_rate(args.ppo, update, args.updates)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
             t1 = time.perf_counter()
             model.train()
             try:
@@ -413,11 +449,13 @@ def train(args: Args) -> Path:
             t2 = time.perf_counter()
             row = dict(update=update + 1, env_steps=(update + 1) * args.envs * args.horizon,
                        episodes=len(episodes), env_steps_per_s=args.envs * args.horizon / (t1 - t0),
-                       rollout_s=t1 - t0, update_s=t2 - t1, **stats,
+                       rollout_s=t1 - t0, update_s=t2 - t1, lr=lr, **stats,
                        **{k: loss_stats[k] for k in ("entropy", "policy_loss", "value_loss", "approx_kl",
-                                                      "clip_fraction")})
-            checkpoint.save_training_state(ckpt, model, optimizer, pcfg,
-                                           dict(update=update + 1, args=args.to_dict()), {"minibatch": generator})
+                                                      "clip_fraction", "explained_variance", "grad_norm")})
+            extra = dict(update=update + 1, args=args.to_dict())
+            if vnorm is not None:
+                extra["value_norm"] = vnorm.to_dict()
+            checkpoint.save_training_state(ckpt, model, optimizer, pcfg, extra, {"minibatch": generator})
             with open(metrics_path, "a", newline="") as f:
                 csv.DictWriter(f, fieldnames=METRIC_COLUMNS).writerow(
                     {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})

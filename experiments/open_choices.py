@@ -1,0 +1,89 @@
+"""A/B arms for the training choices the paper leaves open (experiments/results/open_choices.md).
+
+    python experiments/open_choices.py [--arms base novclip ...] [--seeds 0 1] [--parallel 2]
+        [--updates 60 --envs 8 --horizon 1024] [--out runs/open-choices]
+
+Each arm is the paper's method (its hyperparameter table, feature |cas - desired|, reward form, -100 NMAC)
+with one open choice set otherwise; every arm trains each seed on the fast backend at one fixed budget,
+`--parallel` runs at a time at one torch thread each. A run already in OUT is resumed (`--resume`), a
+finished one skipped, so the command can be given again after any interruption. Each run's
+config.json and metrics.csv are in OUT/<arm>-s<seed>/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# One flag set per arm, against the defaults of `python -m marl_sa.train` (the paper's values and this
+# project's first readings of what the paper leaves open).
+ARMS: dict[str, list[str]] = {
+    "base": [],
+    "novclip": ["--clip-vloss", "false"],
+    "vnorm": ["--value-norm", "true"],
+    "mb128": ["--num-minibatches", "128"],
+    "sepclip": ["--critic-grad", "separate_clip"],
+    "detach": ["--critic-grad", "detach"],
+    "lrlinear": ["--lr-schedule", "linear"],
+}
+
+
+def command(arm: str, seed: int, args: argparse.Namespace) -> list[str]:
+    run_dir = Path(args.out) / f"{arm}-s{seed}"
+    cmd = [sys.executable, "-m", "marl_sa.train", "--backend", "fast", "--threads", "1", "--out", str(run_dir)]
+    if (run_dir / "checkpoint_last.safetensors").exists():
+        return [*cmd, "--resume"]
+    return [*cmd, "--seed", str(seed), "--updates", str(args.updates), "--envs", str(args.envs),
+            "--horizon", str(args.horizon), *ARMS[arm]]
+
+
+def finished_updates(run_dir: Path) -> int:
+    """Updates in the run's metrics.csv (a run stopped by a signal has a policy too, so that says nothing)."""
+    metrics = run_dir / "metrics.csv"
+    if not metrics.is_file():
+        return 0
+    return max(0, sum(1 for line in metrics.read_text().splitlines() if line.strip()) - 1)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    p.add_argument("--parallel", type=int, default=2, help="runs at a time (one torch thread each)")
+    p.add_argument("--updates", type=int, default=60)
+    p.add_argument("--envs", type=int, default=8)
+    p.add_argument("--horizon", type=int, default=1024)
+    p.add_argument("--out", default="runs/open-choices")
+    args = p.parse_args(argv)
+    if args.parallel < 1:
+        p.error("--parallel must be at least 1")
+    queue = [(arm, seed) for arm in args.arms for seed in args.seeds
+             if finished_updates(Path(args.out) / f"{arm}-s{seed}") < args.updates]
+    running: list[tuple[str, subprocess.Popen]] = []
+    failed = []
+    while queue or running:
+        while queue and len(running) < args.parallel:
+            arm, seed = queue.pop(0)
+            run_dir = Path(args.out) / f"{arm}-s{seed}"
+            run_dir.mkdir(parents=True, exist_ok=True)
+            cmd = command(arm, seed, args)
+            print("$", " ".join(cmd), flush=True)
+            log = open(run_dir / "train.log", "a")
+            running.append((run_dir.name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)))
+        time.sleep(5)
+        for name, proc in list(running):
+            if proc.poll() is not None:
+                running.remove((name, proc))
+                print(f"{name}: exit {proc.returncode}", flush=True)
+                if proc.returncode:
+                    failed.append(name)
+    if failed:
+        print("failed: " + ", ".join(failed) + " (see their train.log)", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
