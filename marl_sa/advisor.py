@@ -151,6 +151,14 @@ class NetworkAdvisor(Advisor):
         self.cfg = cfg
         self.extra = extra
         self.deterministic = deterministic
+        self.generator = None
+
+    def sample(self, seed: int | None) -> None:
+        """Draw each action from the policy with a generator seeded with `seed`; None: the most likely one."""
+        import torch
+
+        self.deterministic = seed is None
+        self.generator = None if seed is None else torch.Generator().manual_seed(seed)
 
     @classmethod
     def load(cls, path: str | Path, deterministic: bool = True) -> NetworkAdvisor:
@@ -165,7 +173,7 @@ class NetworkAdvisor(Advisor):
         if not tick.callsigns:
             return np.zeros(0, dtype=np.int64)
         return policy_actions(self.model, tick.ownship, tick.intruders, tick.mask,
-                              deterministic=self.deterministic)
+                              deterministic=self.deterministic, generator=self.generator)
 
 
 class PolicyError(ValueError):
@@ -208,6 +216,10 @@ HELP = {
              "(default 60 NM)",
     "REMOVE": "MARLSA REMOVE ON|OFF: remove aircraft past their last waypoint, past their expected arrival "
               "+ 20 min, or in NMAC (default ON)",
+    "STOPLOS": "MARLSA STOPLOS ON|OFF: case (c)'s early termination: remove an aircraft in loss of separation "
+               "that is at most 5 kt from a stop (removal cause stopped_in_los; default OFF)",
+    "SAMPLE": "MARLSA SAMPLE ON [seed]|OFF: a network policy draws each advisory from its action "
+              "probabilities (seeded) instead of taking the most likely one (default OFF: the most likely)",
     "RESET": "MARLSA RESET: zero the metrics (a simulation reset or IC does this too)",
     "HELP": "MARLSA HELP [subcommand]: this help",
 }
@@ -242,6 +254,7 @@ class Host:
         self._log_path: Path | None = None
         self.warnings: set[str] = set()  # what has been said once (keys), for tests and STATUS
         self._pending: list[str] = []  # stack commands to issue at the next tick
+        self.sample_seed: int | None = None  # MARLSA SAMPLE: None, the most likely advisory
         self.reset()
         _current = self
 
@@ -417,6 +430,8 @@ class Host:
             return False, f"MARLSA POLICY: {exc}; keeping policy {self.advisor.name}"
         if self.enabled:
             self._switch(self.advisor.commands_off, advisor.commands_on)
+        if isinstance(advisor, NetworkAdvisor):
+            advisor.sample(self.sample_seed)
         self.advisor = advisor
         return True, (f"MARLSA: policy {advisor.name} loaded; advisories are "
                       f"{'on' if self.enabled else 'off (MARLSA ON starts them)'}")
@@ -489,7 +504,9 @@ class Host:
         log = f"log {self._log_path}" if self._log_path else "no log"
         return True, (f"MARLSA: policy {self.advisor.name}, advisories {'on' if self.enabled else 'off'}, "
                       f"{n} aircraft, {self.ticks} cycles, range {self.cfg.max_range_m / NM_TO_M:g} NM, "
-                      f"removals {'on' if self.cfg.remove_nmac else 'off'}, {log}; "
+                      f"removals {'on' if self.cfg.remove_nmac else 'off'}, "
+                      f"stop-in-LoS {'on' if self.cfg.remove_stopped_in_los else 'off'}, "
+                      f"advisories {'most likely' if self.sample_seed is None else 'sampled'}, {log}; "
                       + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
 
     def _cmd_range(self, nm: str):
@@ -508,6 +525,27 @@ class Host:
         on = flag.upper() == "ON"
         self._reconfigure(remove_nmac=on, remove_destination=on, remove_eta=on)
         return True, f"MARLSA: removals {'on' if on else 'off'}"
+
+    def _cmd_stoplos(self, flag: str):
+        if flag.upper() not in ("ON", "OFF"):
+            return False, f"MARLSA STOPLOS: expected ON or OFF, got {flag!r}. Usage: {HELP['STOPLOS']}"
+        on = flag.upper() == "ON"
+        self._reconfigure(remove_stopped_in_los=on)
+        return True, f"MARLSA: early termination of aircraft stopped in LoS {'on' if on else 'off'}"
+
+    def _cmd_sample(self, flag: str, seed: str = "0"):
+        if flag.upper() not in ("ON", "OFF"):
+            return False, f"MARLSA SAMPLE: expected ON or OFF, got {flag!r}. Usage: {HELP['SAMPLE']}"
+        try:
+            value = int(seed)
+        except ValueError:
+            return False, f"MARLSA SAMPLE: the seed {seed!r} is not an integer. Usage: {HELP['SAMPLE']}"
+        self.sample_seed = value if flag.upper() == "ON" else None
+        if isinstance(self.advisor, NetworkAdvisor):
+            self.advisor.sample(self.sample_seed)
+        if self.sample_seed is None:
+            return True, "MARLSA: advisories are the policy's most likely ones"
+        return True, f"MARLSA: advisories drawn from the policy, seed {value}"
 
     def _cmd_reset(self):
         self.reset()

@@ -83,6 +83,10 @@ SECTOR_RADIUS_M = 30.0 * NM_TO_M
 # urban/regional air mobility, low enough that TAS is within 2.5 % of CAS (so route times computed from CAS
 # are close), and well clear of the ground for BlueSky's performance model.
 ALT_M = 1500.0 * FT_TO_M
+# The cases evaluated with the paper's early termination of aircraft stopped in LoS (ControllerConfig.
+# remove_stopped_in_los): case (c), whose random intermediate waypoints can make an episode infeasible
+# without hovering.
+EARLY_TERMINATION_CASES = ("c",)
 DEFAULT_ACTYPE = "EC35"  # OpenAP Eurocopter EC135: measured able to hover in BlueSky 1.1.1
 
 MIN_ENDPOINT_SEPARATION_M = 5.0 * NM_TO_M

@@ -2,7 +2,8 @@
 
 Once per simulated second, for every aircraft in a :class:`marl_sa.sim.Snapshot`:
 accumulate the episode metrics, compute the reward (training), decide removals (NMAC, last waypoint
-passed, expected arrival + 20 min exceeded), and compute the paper's features for those that stay.
+passed, expected arrival + 20 min exceeded, and where switched on case (c)'s early termination of an
+aircraft stopped in loss of separation), and compute the paper's features for those that stay.
 Advisories map an action (0 decrease, 1 hold, 2 increase) to a CAS target.
 
 It is pure: it reads snapshots and returns decisions; the caller (plugin or environment) applies them
@@ -41,6 +42,11 @@ class ControllerConfig:
     remove_nmac: bool = True
     remove_destination: bool = True
     remove_eta: bool = True
+    # Case (c)'s rule (paper, "Unseen Sector Structure Configurations"): "we allow the early termination of
+    # an aircraft's trajectory if it is in a loss-of-separation and can decelerate to a stop", read as: in
+    # LoS with some intruder and at most one advisory step (5 kt) from a stop, i.e. the next decrease stops
+    # it. Its own removal cause, "stopped_in_los"; off except in case (c).
+    remove_stopped_in_los: bool = False
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def to_dict(self) -> dict:
@@ -200,7 +206,7 @@ class Controller:
         pairs = metrics.pairwise(snap.pos_m, snap.vel_mps, alt_m)
         deviation = snap.cas_mps - desired
         abs_deviation = np.abs(deviation)
-        events = self.metrics.add_second(snap.callsigns, pairs, alt_m, abs_deviation, dt_s)
+        events = self.metrics.add_second(snap.callsigns, pairs, alt_m, abs_deviation, snap.cas_mps, dt_s)
 
         rewards = None
         if with_reward:
@@ -225,6 +231,11 @@ class Controller:
         if cfg.remove_eta and snap.time_s > rows.first_deadline_s:
             for k in np.flatnonzero(snap.time_s > deadline):
                 removed.setdefault(snap.callsigns[k], "eta")
+        if cfg.remove_stopped_in_los and events.los_pairs:
+            in_los = {cs for pair in events.los_pairs for cs in pair}
+            for k in np.flatnonzero(snap.cas_mps <= cfg.step_mps):
+                if snap.callsigns[k] in in_los:
+                    removed.setdefault(snap.callsigns[k], "stopped_in_los")
         if removed:
             self._drop_rows()
         for cs, cause in removed.items():

@@ -75,10 +75,10 @@ CDR_COMMANDS = frozenset({"ASAS", "CDMETHOD", "RESO", "RESOOFF", "NORESO", "RMET
                           "HRFAC", "HRESOFAC", "RFACV", "RESOFACV", "RSZONER", "RESOZONER", "RSZONEDH",
                           "RESOZONEDH", "PRIORULES"})
 
-METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence", "sim_time_s",
-                  "removed_destination", "removed_eta", "removed_nmac")
-COLUMNS = ("policy", "scenario", "case", "seed", "index", *METRIC_COLUMNS, "wall_s", "status",
-           "ended", "time_limit_s", "warnings", "policy_spec", "path")
+METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence", "sim_time_s", "hover_share",
+                  "removed_destination", "removed_eta", "removed_nmac", "removed_stopped_in_los")
+COLUMNS = ("policy", "scenario", "case", "seed", "index", *METRIC_COLUMNS, "actions", "stop_in_los", "wall_s",
+           "status", "ended", "time_limit_s", "warnings", "policy_spec", "path")
 
 # The summary's metrics, in the paper's column order, with the labels of tab:model-safety.
 SUMMARY_METRICS = (("nmacs", "NMACs"), ("speed_adherence", "Speed Adher."), ("los_time_s", "LoS Time (s)"))
@@ -301,6 +301,10 @@ def run_episode(simulation, job: dict) -> dict:
         for part in c.text.split(";"):
             line_of.setdefault(part.strip(), c.line_no)
     own = [f"MARLSA POLICY {_quote(job['policy_spec'])}", "MARLSA ON"]
+    if job.get("stop_in_los"):
+        own.append("MARLSA STOPLOS ON")
+    if job.get("sample_seed") is not None:
+        own.append(f"MARLSA SAMPLE ON {job['sample_seed']}")
     if job.get("track_path"):
         own.append(f"MARLSA LOG {_quote(job['track_path'])}")
     warnings: list[str] = list(job.get("file_warnings", ()))
@@ -359,7 +363,8 @@ def run_episode(simulation, job: dict) -> dict:
     # Collect the metrics whatever happened, then leave the plugin idle for the next episode's reset.
     metrics_path = Path(job["metrics_path"])
     metrics_path.unlink(missing_ok=True)
-    sim.stack(f"MARLSA METRICS {_quote(str(metrics_path))}", "MARLSA LOG OFF", "MARLSA OFF")
+    sim.stack(f"MARLSA METRICS {_quote(str(metrics_path))}", "MARLSA LOG OFF", "MARLSA OFF", "MARLSA STOPLOS OFF",
+              "MARLSA SAMPLE OFF")
     simulation.step()
     sim.take_messages()
     if metrics_path.exists():
@@ -502,11 +507,12 @@ def _fmt(value) -> str:
     return str(value)
 
 
-def _episode_row(policy: Policy, scenario: Scenario, limit_s: float, result: dict | None, status: str) -> dict:
+def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str) -> dict:
     row = {c: "" for c in COLUMNS}
     row.update(policy=policy.tag, scenario=scenario.name, case=scenario.case, seed=_fmt(scenario.seed),
-               index=_fmt(scenario.index), status=status, time_limit_s=_fmt(float(limit_s)),
-               policy_spec=policy.spec, path=str(scenario.path))
+               index=_fmt(scenario.index), status=status, time_limit_s=_fmt(float(job["time_limit_s"])),
+               policy_spec=policy.spec, path=str(scenario.path), actions=job["actions"],
+               stop_in_los="on" if job["stop_in_los"] else "off")
     if result is not None:
         row["wall_s"] = f"{result.get('wall_s', 0.0):.2f}"
         row["ended"] = result.get("ended") or ""
@@ -572,7 +578,7 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
     init_failures = 0
 
     def record(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str) -> None:
-        row = _episode_row(policy, scenario, job["time_limit_s"], result, status)
+        row = _episode_row(policy, scenario, job, result, status)
         writer.writerow(row)
         rows_file.flush()
         run.done += 1
@@ -651,7 +657,13 @@ def _interrupt(signum, frame):
 
 def _scenario_job(policy: Policy, scenario: Scenario, args, tracks: bool, out: Path) -> dict:
     limit = time_limit_s(scenario, args.time_limit)
+    rule = args.early_termination
+    network = policy.spec.lower() not in BASELINES
     return dict(
+        stop_in_los=rule == "on" or (rule == "auto" and scenario.case in airspace.EARLY_TERMINATION_CASES),
+        # Each episode's own draw, the same for every policy and rerun: seeded by the file's name.
+        sample_seed=zlib.crc32(b"sample:" + scenario.name.encode()) if args.sample and network else None,
+        actions=("sampled" if args.sample else "greedy") if network else "",
         policy_spec=policy.spec,
         commands=[(c.time_s, c.line_no, c.text) for c in scenario.commands],
         time_limit_s=limit,
@@ -694,10 +706,15 @@ def evaluate(args) -> int:
     done_rows, rows_file = _open_rows(rows_path, args.retry_failed)
     try:
         known = {r["policy"]: r["policy_spec"] for r in done_rows}
+        choice = {r["policy"]: r["actions"] for r in done_rows if r["actions"]}
         for p in policies:
             if p.tag in known and known[p.tag] != p.spec:
                 raise UsageError(f"{rows_path} already has policy {p.tag!r} from {known[p.tag]}; name this one "
                                  f"differently with --policy OTHER={p.spec}")
+            now = "sampled" if args.sample else "greedy"
+            if choice.get(p.tag, now) != now:
+                raise UsageError(f"{rows_path} has policy {p.tag!r} with {choice[p.tag]} actions; this run's are "
+                                 f"{now}: name it differently with --policy OTHER={p.spec}, or use another --out")
         done = {(r["policy"], r["scenario"]) for r in done_rows}
         scenarios = [load_scenario(f) for f in files]
         todo = [(p, s) for s in scenarios for p in policies if (p.tag, s.name) not in done]
@@ -714,7 +731,7 @@ def evaluate(args) -> int:
             if reason is None and not s.commands:
                 reason = "the file holds no commands"
             if reason:  # nothing BlueSky could be given: a row now, no worker needed
-                writer.writerow(_episode_row(p, s, job["time_limit_s"], None, f"failed: {reason}"))
+                writer.writerow(_episode_row(p, s, job, None, f"failed: {reason}"))
                 rows_file.flush()
                 run.done += 1
                 run.failed += 1
@@ -923,6 +940,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: expected duration + 25 min for marl_sa files, else 4 h)")
     p.add_argument("--tracks", action=argparse.BooleanOptionalAction, default=None,
                    help=f"write OUT/tracks/<policy>/<scenario>.csv (default: on for up to {TRACKS_AUTO_MAX} episodes)")
+    p.add_argument("--sample", action="store_true", help="network policies draw each advisory from their action "
+                   "probabilities (seeded per episode) instead of taking the most likely one; the actions column "
+                   "says which")
+    p.add_argument("--early-termination", choices=("auto", "on", "off"), default="auto",
+                   help="case (c)'s rule: remove an aircraft in loss of separation that is at most 5 kt from a stop "
+                        "(removed_stopped_in_los); auto: on for the files of case c, off for the rest")
     p.add_argument("--lenient", action="store_true", help="run files with lines BlueSky rejects (listed in the "
                    "warnings column) instead of failing them")
     p.add_argument("--retry-failed", action="store_true", help="rerun the episodes that failed before")

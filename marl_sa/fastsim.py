@@ -57,6 +57,7 @@ import numpy as np
 from marl_sa import airspace, features, geo, metrics
 from marl_sa.controller import Controller
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, SPAWN_CLEARANCE_M, EnvConfig, check_plan
+from marl_sa.metrics import HOVER_CAS_MPS
 from marl_sa.reward import reward_of
 from marl_sa.sim import Snapshot
 from marl_sa.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
@@ -83,7 +84,7 @@ EC35_AXMAX_MPS2 = 3.5  # perfoap.calc_axmax: axmax_rotor
 
 DT_S = 1.0
 SPAWN_EPS_S = 1e-9  # env.py spawns a flight when spawn_time <= now + 1e-9
-_CAUSES = ("nmac", "destination", "eta")  # codes 1, 2, 3; the controller's precedence, first wins
+_CAUSES = ("nmac", "destination", "eta", "stopped_in_los")  # codes 1-4; the controller's precedence, first wins
 
 
 # --- the EC35 on a one-waypoint route, one BlueSky second (aero.py, geo/_geo.py, traffic/*.py) --------------
@@ -251,7 +252,8 @@ class FastVectorEnv:
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
         self._centre: tuple[float, float] | None = None  # every plan's centre, when they share one
         # EpisodeMetrics' sums, per environment.
-        self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s = (np.zeros(n_envs) for _ in range(4))
+        self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_hover_s = (
+            np.zeros(n_envs) for _ in range(5))
         self._m_density = np.zeros(n_envs, dtype=np.int64)
         self._m_removed = np.zeros((n_envs, len(_CAUSES)), dtype=np.int64)
         self._m_nmac_pairs: list[set] = [set() for _ in range(n_envs)]
@@ -385,7 +387,7 @@ class FastVectorEnv:
         self._n_created[k] = 0
         for flags in (self._active, self._lnav, self._seen, self._lnav_seen):
             flags[k] = False
-        self._m_los_s[k] = self._m_sim_s[k] = self._m_aircraft_s[k] = self._m_adherent_s[k] = 0.0
+        self._m_los_s[k] = self._m_sim_s[k] = self._m_aircraft_s[k] = self._m_adherent_s[k] = self._m_hover_s[k] = 0.0
         self._m_density[k] = 0
         self._m_removed[k] = 0
         self._m_nmac_pairs[k] = set()
@@ -555,6 +557,7 @@ class FastVectorEnv:
         adherent = np.bincount(env_of, abs_deviation <= self._m_tol_mps, minlength=self.n_envs)
         los_pairs = 0.5 * np.bincount(env_of, los.sum(axis=1), minlength=self.n_envs)
         self._m_adherent_s[sub] += adherent[sub]
+        self._m_hover_s[sub] += np.bincount(env_of, cas < HOVER_CAS_MPS, minlength=self.n_envs)[sub]
         self._m_los_s[sub] += los_pairs[sub]
         in_nmac = nmac.any(axis=1)
         if in_nmac.any():
@@ -569,6 +572,8 @@ class FastVectorEnv:
             self._reward.ravel()[flat] = terms.reward
 
         cause = np.zeros(flat.size, np.int8)  # written in reverse precedence, so that the first cause wins
+        if cfg.remove_stopped_in_los:
+            cause[los.any(axis=1) & (cas <= cfg.step_mps)] = 4
         if cfg.remove_eta:
             cause[self._time[env_of] > self._deadline.ravel()[flat]] = 3
         if cfg.remove_destination and not self._lnav[sub][act].all():
@@ -614,6 +619,7 @@ class FastVectorEnv:
             "density": int(self._m_density[k]),
             "aircraft": int(self._seen[k].sum()),
             "sim_time_s": float(self._m_sim_s[k]),
+            "hover_share": float(self._m_hover_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
         }
         for cause in metrics.STANDARD_REMOVAL_CAUSES:
             row[f"removed_{cause}"] = int(self._m_removed[k, _CAUSES.index(cause)])

@@ -19,7 +19,8 @@ ADHERENCE_TOL_MPS = 10.0 * KT_TO_MPS  # |cas - desired| within 10 kt counts as a
 HOVER_CAS_MPS = 5.0 * KT_TO_MPS  # below 5 kt CAS an aircraft counts as hovering (one advisory step from 0)
 
 # Causes of removal that every row reports, 0 when none happened, so tables of runs line up.
-STANDARD_REMOVAL_CAUSES = ("destination", "eta", "nmac")
+# "stopped_in_los": case (c)'s early termination (ControllerConfig.remove_stopped_in_los).
+STANDARD_REMOVAL_CAUSES = ("destination", "eta", "nmac", "stopped_in_los")
 
 
 def as_xy(a, name: str) -> np.ndarray:
@@ -351,6 +352,7 @@ class EpisodeMetrics:
         self._sim_time_s = 0.0
         self._aircraft_s = 0.0
         self._adherent_aircraft_s = 0.0
+        self._hover_aircraft_s = 0.0
         self._density = 0
 
     def update(
@@ -385,18 +387,18 @@ class EpisodeMetrics:
 
         los, nmac = separation_masks(pos, alt_m, self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m,
                                      pairs=pairs)
-        return self._add(callsigns, los, nmac, np.abs(cas - desired), dt_s, pairs)
+        return self._add(callsigns, los, nmac, np.abs(cas - desired), cas, dt_s, pairs)
 
     def add_second(self, callsigns: Sequence[str], pairs: PairGeometry, alt_m, speed_deviation_mps: np.ndarray,
-                   dt_s: float = 1.0) -> StepEvents:
+                   cas_mps: np.ndarray, dt_s: float = 1.0) -> StepEvents:
         """`update` for a caller that already holds the snapshot's geometry and |cas - desired| (N,) in m/s
         (the controller, which shares them with the reward): the same sums, without re-checking the
         inputs. ``pairs`` is `pairwise` of the snapshot, alt_m as given to it (or None)."""
         los, nmac = pairs.separation_masks(self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m, alt_m)
-        return self._add(callsigns, los, nmac, speed_deviation_mps, dt_s, pairs)
+        return self._add(callsigns, los, nmac, speed_deviation_mps, cas_mps, dt_s, pairs)
 
     def _add(self, callsigns: Sequence[str], los: np.ndarray, nmac: np.ndarray, speed_deviation_mps: np.ndarray,
-             dt_s: float, pairs: PairGeometry | None = None) -> StepEvents:
+             cas_mps: np.ndarray, dt_s: float, pairs: PairGeometry | None = None) -> StepEvents:
         n = len(callsigns)
         los_pairs = _callsign_pairs(callsigns, los, pairs)
         # NMAC lies within LoS when its limits do (the defaults): no LoS, then no NMAC to look for.
@@ -409,6 +411,7 @@ class EpisodeMetrics:
         self._aircraft_s += dt_s * n
         adherent = np.less_equal(speed_deviation_mps, self.adherence_tol_mps)
         self._adherent_aircraft_s += dt_s * np.count_nonzero(adherent)
+        self._hover_aircraft_s += dt_s * np.count_nonzero(np.less(cas_mps, HOVER_CAS_MPS))
         if n > self._density:
             self._density = n
         return StepEvents(los_pairs, nmac_pairs)
@@ -427,9 +430,11 @@ class EpisodeMetrics:
         nmacs: distinct callsign pairs ever in NMAC; los_time_s: sum of dt_s times the pairs in LoS;
         speed_adherence: share of aircraft-seconds within ADHERENCE_TOL_MPS of the desired CAS (NaN
         without aircraft-seconds); density: most aircraft in one update; aircraft: distinct callsigns;
-        sim_time_s: sum of dt_s; removed_<cause>: aircraft removed for each cause.
+        sim_time_s: sum of dt_s; hover_share: share of aircraft-seconds below HOVER_CAS_MPS (NaN without
+        aircraft-seconds); removed_<cause>: aircraft removed for each cause.
         """
         adherence = self._adherent_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
+        hover = self._hover_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
         row: dict[str, float | int] = {
             "nmacs": len(self._nmac_pairs),
             "los_time_s": self._los_time_s,
@@ -437,6 +442,7 @@ class EpisodeMetrics:
             "density": self._density,
             "aircraft": len(self._callsigns),
             "sim_time_s": self._sim_time_s,
+            "hover_share": hover,
         }
         for cause in STANDARD_REMOVAL_CAUSES:
             row[f"removed_{cause}"] = len(self._removed[cause])

@@ -377,8 +377,10 @@ def policy_actions(
     intruders_np: np.ndarray,
     mask_np: np.ndarray,
     deterministic: bool = True,
+    generator: torch.Generator | None = None,
 ) -> np.ndarray:
-    """Actions (int64 [B], 0 / 1 / 2) for numpy features, as the BlueSky plugin needs them."""
+    """Actions (int64 [B], 0 / 1 / 2) for numpy features, as the BlueSky plugin needs them: the most likely
+    action when `deterministic`, else one drawn from the policy with `generator`."""
     device = next(model.parameters()).device
     ownship = torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device)
     intruders = torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device)
@@ -386,5 +388,5 @@ def policy_actions(
     if ownship.ndim == 2 and ownship.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     with torch.inference_mode():
-        action, _, _, _ = model.act(ownship, intruders, mask, deterministic=deterministic)
+        action, _, _, _ = model.act(ownship, intruders, mask, deterministic=deterministic, generator=generator)
     return action.cpu().numpy().astype(np.int64)

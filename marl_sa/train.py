@@ -31,10 +31,11 @@ from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.metrics import ADHERENCE_TOL_MPS, HOVER_CAS_MPS
-from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
+from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
 
+BACKENDS = ("bluesky", "fast")
 # The reward an aircraft gets in NMAC, and nowhere else: counting it counts NMAC aircraft in the rollout.
 NMAC_REWARD = -DEFAULT_REWARD_CONFIG.nmac_penalty
 REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig weights a run may set
@@ -47,7 +48,7 @@ METRIC_COLUMNS = (
 # What a resumed run must be given as it was started with: the rest (updates, threads, compile, where env 0
 # runs) may change between the parts of a run.
 RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
-                *REWARD_FIELDS, "ppo")
+                *REWARD_FIELDS, "ppo", "policy_config")
 
 
 @dataclass
@@ -77,11 +78,88 @@ class Args:
     alpha_los: float = DEFAULT_REWARD_CONFIG.alpha_los
     lookahead_s: float = DEFAULT_REWARD_CONFIG.lookahead_s  # L, the conflict look-ahead (the paper gives none)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    # The network's other PolicyConfig fields (d_model, ffn, heads, ...; kind, layers and the ownship feature
+    # are the fields above), as given in a config file's "policy_config"; the paper's widths when empty.
+    policy_config: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["ppo"] = asdict(self.ppo)
         return d
+
+    def policy_cfg(self) -> PolicyConfig:
+        return PolicyConfig(kind=self.policy, layers=self.layers, signed_speed_deviation=self.signed_speed_deviation,
+                            **self.policy_config)
+
+
+# The PolicyConfig fields that Args holds under names of its own.
+_POLICY_FIELDS_IN_ARGS = {"kind": "policy", "layers": "layers", "signed_speed_deviation": "signed_speed_deviation"}
+
+
+def load_config(path: str) -> dict:
+    """The settings of a JSON config file (``--config``), checked key by key: a dict of Args field names to
+    values, "ppo" a dict of PPOConfig fields, "policy_config" a dict of PolicyConfig fields. Any subset may
+    be given; a run's own config.json is such a file. Raises ValueError saying what is wrong."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as err:
+        raise ValueError(f"cannot read {path}: {err.strerror}") from err
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not JSON: {err}") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} holds a JSON {type(data).__name__}; a config is an object of settings")
+    defaults = Args()
+    known = {f.name for f in fields(Args)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)}; a config's keys are {', '.join(sorted(known))}")
+    if data.get("resume", False) is not False:
+        raise ValueError(f"{path}: resume is a command-line choice (--resume), not a setting of a run")
+    settings: dict = {}
+    for name, value in data.items():
+        if name == "ppo":
+            settings["ppo"] = _checked_section(path, "ppo", value, asdict(PPOConfig()))
+        elif name == "policy_config":
+            cfg = _checked_section(path, "policy_config", value, PolicyConfig().to_dict())
+            for key, arg in _POLICY_FIELDS_IN_ARGS.items():
+                if key in cfg:
+                    own = data.get(arg, getattr(defaults, arg))
+                    if cfg[key] != own:
+                        raise ValueError(f"{path}: policy_config.{key} is {cfg[key]!r} but {arg} is {own!r}: give one")
+                    del cfg[key]
+            settings["policy_config"] = cfg
+        elif name != "resume":
+            settings[name] = _checked_value(path, name, value, getattr(defaults, name))
+    return settings
+
+
+def _checked_section(path: str, section: str, value, defaults: dict) -> dict:
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: {section} must be an object of settings, got {value!r}")
+    unknown = sorted(set(value) - set(defaults))
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {section}.{', '.join(unknown)}; its keys are "
+                         f"{', '.join(sorted(defaults))}")
+    return {k: _checked_value(path, f"{section}.{k}", v, defaults[k]) for k, v in value.items()}
+
+
+def _checked_value(path: str, name: str, value, default):
+    """value as the type of the setting's default (an int where a float is due is taken as that float)."""
+    if isinstance(default, bool) or default is None and name != "init_from":
+        ok = isinstance(value, bool)
+    elif name == "init_from":
+        ok = value is None or isinstance(value, str)
+    elif isinstance(default, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        want = "null or a path" if name == "init_from" else type(default).__name__
+        raise ValueError(f"{path}: {name} must be {want}, got {value!r}")
+    return value
 
 
 def parse_args(argv=None) -> Args:
@@ -95,7 +173,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--seed", type=int, default=Args.seed)
     p.add_argument("--out", default=None, help="run directory (default runs/<policy>-<layers>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
-    p.add_argument("--backend", choices=("bluesky", "fast"), default=Args.backend,
+    p.add_argument("--backend", choices=BACKENDS, default=Args.backend,
                    help="bluesky: the real simulator, one process per env; fast: all envs in one "
                         "NumPy program validated against BlueSky (marl_sa.fastsim). Evaluation always uses BlueSky")
     p.add_argument("--case", choices=airspace.CASES, default=Args.case, help="airspace to train on")
@@ -126,18 +204,36 @@ def parse_args(argv=None) -> Args:
             p.add_argument(flag, type=_boolean, default=value, metavar="BOOL", help=f"PPO {f.name} (default {value})")
         else:
             p.add_argument(flag, type=type(value), default=value, help=f"PPO {f.name} (default {value})")
+    p.add_argument("--config", metavar="FILE",
+                   help="a JSON file of this run's settings (any Args field, 'ppo' and 'policy_config' objects; a "
+                        "run's own config.json is one): it replaces the defaults, flags given here replace it")
     ns = p.parse_args(argv)
+    explicit = _explicit(p, argv)
     try:
-        ppo = PPOConfig(**{f.name: getattr(ns, f.name) for f in fields(PPOConfig)})
+        settings = load_config(ns.config) if ns.config else {}
+    except ValueError as err:
+        p.error(f"--config: {err}")
+    # Defaults < the config file < the flags given.
+    values = {f.name: settings.get(f.name, getattr(ns, f.name)) for f in fields(Args)
+              if f.name not in ("ppo", "policy_config", "out")}
+    values.update({name: getattr(ns, name) for name in explicit if name in values})
+    ppo_values = {f.name: getattr(ns, f.name) if f.name in explicit else settings.get("ppo", {}).get(
+        f.name, getattr(ns, f.name)) for f in fields(PPOConfig)}
+    try:
+        ppo = PPOConfig(**ppo_values)
     except ValueError as err:
         p.error(f"PPO settings: {err}")
-    out = ns.out or f"runs/{ns.policy}-{ns.layers}-s{ns.seed}"
-    args = Args(policy=ns.policy, layers=ns.layers, updates=ns.updates, envs=ns.envs, horizon=ns.horizon,
-                seed=ns.seed, out=out, resume=ns.resume, backend=ns.backend, case=ns.case,
-                env_in_process=ns.env_in_process,
-                threads=ns.threads, compile=ns.compile, signed_speed_deviation=ns.signed_speed_deviation,
-                init_from=ns.init_from, alpha_v=ns.alpha_v, alpha_conflict=ns.alpha_conflict,
-                alpha_los=ns.alpha_los, lookahead_s=ns.lookahead_s, ppo=ppo)
+    out = ns.out if "out" in explicit else settings.get("out")
+    out = out or f"runs/{values['policy']}-{values['layers']}-s{values['seed']}"
+    args = Args(**values, out=out, ppo=ppo, policy_config=settings.get("policy_config", {}))
+    for name, choices in (("policy", KINDS), ("backend", BACKENDS), ("case", airspace.CASES),
+                          ("env_in_process", ("auto", "yes", "no"))):
+        if getattr(args, name) not in choices:
+            p.error(f"{name} must be one of {', '.join(choices)}, got {getattr(args, name)!r}")
+    try:
+        args.policy_cfg()
+    except (TypeError, ValueError) as err:
+        p.error(f"policy_config: {err}")
     for name in REWARD_WEIGHTS:
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0.0):
             p.error(f"--{name.replace('_', '-')} must be a finite number >= 0")
@@ -150,8 +246,9 @@ def parse_args(argv=None) -> Args:
             p.error(f"--{name} must be at least 1")
     if args.policy == "attention" and args.layers != Args.layers:
         p.error("--layers sets the transformer's encoder layers; the attention baseline has none to set")
-    if args.resume:
-        args = _resumed(args, _explicit(p, argv), p)
+    if args.resume:  # what the config file sets counts as given, as its flags would
+        given = explicit | (set(settings) - {"ppo"}) | set(settings.get("ppo", {}))
+        args = _resumed(args, given, p)
     if args.backend == "fast":
         from marl_sa.fastsim import SUPPORTED_CASES
 
@@ -373,7 +470,7 @@ def train(args: Args) -> Path:
                          "or give another --out")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    pcfg = PolicyConfig(kind=args.policy, layers=args.layers, signed_speed_deviation=args.signed_speed_deviation)
+    pcfg = args.policy_cfg()
     model = make_policy(pcfg)
     if args.init_from is not None:
         _init_weights(model, args.init_from)

@@ -355,6 +355,9 @@ def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, b
     for r in rows.values():
         assert r["status"] == "ok" and r["ended"] == "time_limit", r
         assert float(r["sim_time_s"]) == pytest.approx(120.0, abs=1.0)
+    # Case (c)'s early termination is on for its files only; a network's advisories are its most likely ones.
+    assert {s: r["stop_in_los"] for (_, s), r in rows.items()} == {"c_3_0": "on", "loiter": "off"}
+    assert {p: r["actions"] for (p, _), r in rows.items()} == {"none": "", "transformer-1-s0": "greedy"}
     with open(out / "tracks" / "transformer-1-s0" / "loiter.csv", newline="") as f:
         actions = {r["action"] for r in csv.DictReader(f)}
     assert actions and actions <= {"0", "1", "2"}  # the network advised every second

@@ -385,6 +385,7 @@ def run_random(env: FastVectorEnv, n_steps: int, p_decrease: float = 1 / 3, plan
     ("default", EnvConfig(), 1500, 1 / 3),
     ("time limit", EnvConfig(max_episode_s=300.0), 1200, 1 / 3),
     ("deadline", EnvConfig(controller=ControllerConfig(eta_buffer_s=-900.0)), 1500, 0.45),
+    ("stop in LoS", EnvConfig(controller=ControllerConfig(remove_stopped_in_los=True)), 1500, 0.45),
 ])
 def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease):
     fast = run_random(FastVectorEnv(3, 7, config), n_steps, p_decrease)
@@ -401,7 +402,7 @@ def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease
         n_final += len(f.final.callsigns)
         n_episodes += len(f.episodes)
     expected = {"default": {"causes": {"nmac"}}, "time limit": {"finals": 1, "episodes": 3},
-                "deadline": {"causes": {"eta"}}}[name]
+                "deadline": {"causes": {"eta"}}, "stop in LoS": {"causes": {"stopped_in_los"}}}[name]
     assert expected.get("causes", set()) <= causes
     assert n_final >= expected.get("finals", 0) and n_episodes >= expected.get("episodes", 0)
 
@@ -585,6 +586,21 @@ def test_each_removal_rule():
     assert [(c, cause) for _, c, cause, _ in removals] == [("AC000", "nmac"), ("AC001", "nmac")]
     assert removals[0][3] == removals[1][3] and step.episodes[0]["nmacs"] == 1
     assert step.episodes[0]["los_time_s"] > 0.0
+
+
+def test_case_c_early_termination_removes_aircraft_stopped_in_los_only_when_on():
+    # Head-on, 5.5 NM apart, both slowing to a hover: they stop about 4.7 NM apart, in LoS and short of NMAC.
+    plan = one_route_plan((0.0, [[-2.75, 0], [10, 0]], 100), (0.0, [[2.75, 0], [-10, 0]], 100))
+    on = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(remove_stopped_in_los=True, eta_buffer_s=60.0)))
+    removals, _, step = fly(on, plan, lambda cs, t: DECREASE)
+    assert sorted((c, cause) for _, c, cause, _ in removals) == [("AC000", "stopped_in_los"),
+                                                                 ("AC001", "stopped_in_los")]
+    assert removals[0][3] == removals[1][3] and step.episodes[0]["removed_stopped_in_los"] == 2
+    assert step.episodes[0]["nmacs"] == 0 and step.episodes[0]["los_time_s"] > 0.0
+    # Off (the default): they hover in LoS until their deadline.
+    off = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0)))
+    removals, _, step = fly(off, plan, lambda cs, t: DECREASE)
+    assert {cause for _, _, cause, _ in removals} == {"eta"} and step.episodes[0]["removed_stopped_in_los"] == 0
 
 
 def test_speed_response_measured_in_bluesky():

@@ -64,7 +64,8 @@ def test_episode_metrics_hand_count():
         callsigns = [callsigns[k] for k in order]
         pos = pos[order]
         # Adherence: A always 5 kt off (adheres), B 20 kt off (never), the others exactly on speed.
-        desired = {"A": 30.0, "B": 30.0, "C": 25.0, "D": 25.0, "E": 40.0}
+        # D hovers (2 m/s, under 5 kt) at its desired speed.
+        desired = {"A": 30.0, "B": 30.0, "C": 25.0, "D": 2.0, "E": 40.0}
         offset_kt = {"A": 5.0, "B": 20.0, "C": 0.0, "D": 0.0, "E": 0.0}
         cas = [desired[c] + offset_kt[c] * KT_TO_MPS for c in callsigns]
         events.append(m.update(callsigns, pos, None, cas, [desired[c] for c in callsigns]))
@@ -87,21 +88,25 @@ def test_episode_metrics_hand_count():
         "density": 5,
         "aircraft": 5,
         "sim_time_s": 10.0,
+        "hover_share": 10 / aircraft_s,  # D in all 10 updates
         "removed_destination": 1,
         "removed_eta": 0,
         "removed_nmac": 2,
+        "removed_stopped_in_los": 0,
         "removed_left_sector": 1,
     }
-    assert list(row)[:9] == [
+    assert list(row)[:11] == [
         "nmacs",
         "los_time_s",
         "speed_adherence",
         "density",
         "aircraft",
         "sim_time_s",
+        "hover_share",
         "removed_destination",
         "removed_eta",
         "removed_nmac",
+        "removed_stopped_in_los",
     ]
 
 
@@ -124,8 +129,8 @@ def test_episode_metrics_weights_by_dt_and_uses_altitude():
 def test_episode_metrics_empty():
     m = EpisodeMetrics()
     row = m.as_row()
-    assert math.isnan(row["speed_adherence"])
-    assert {k: v for k, v in row.items() if k != "speed_adherence"} == {
+    assert math.isnan(row["speed_adherence"]) and math.isnan(row["hover_share"])
+    assert {k: v for k, v in row.items() if k not in ("speed_adherence", "hover_share")} == {
         "nmacs": 0,
         "los_time_s": 0.0,
         "density": 0,
@@ -134,6 +139,7 @@ def test_episode_metrics_empty():
         "removed_destination": 0,
         "removed_eta": 0,
         "removed_nmac": 0,
+        "removed_stopped_in_los": 0,
     }
     assert m.update([], np.zeros((0, 2)), None, [], []) == StepEvents([], [])
     assert math.isnan(m.as_row()["speed_adherence"])

@@ -24,7 +24,8 @@ from marl_sa.units import KT_TO_MPS, NM_TO_M, R_PZ_M
 
 from .conftest import REPO, run_sections
 
-SUBCOMMANDS = ("POLICY", "ON", "OFF", "DESIRED", "METRICS", "LOG", "STATUS", "RANGE", "REMOVE", "RESET", "HELP")
+SUBCOMMANDS = ("POLICY", "ON", "OFF", "DESIRED", "METRICS", "LOG", "STATUS", "RANGE", "REMOVE", "STOPLOS", "SAMPLE",
+               "RESET", "HELP")
 
 
 LOADING = r'''
@@ -362,6 +363,48 @@ def test_scenario_with_cr_line_endings_and_other_plugins_commands(plugin_run):
     assert out["warnings"] == ["envelope:A320"]
 
 
+STOP_IN_LOS = r'''
+start()
+command("MARLSA ON")
+HOST.advisor = Fixed(DECREASE)
+replies = dict(on=command("MARLSA STOPLOS ON"), bad=command("MARLSA STOPLOS MAYBE"),
+               bad_seed=command("MARLSA SAMPLE ON x"), sample_on=command("MARLSA SAMPLE ON 7"),
+               sample_off=command("MARLSA SAMPLE OFF"))
+# Head-on, 5.5 NM apart, both slowing to a hover: they stop in LoS, short of NMAC. Then the same pair with the
+# rule off: they hover on.
+sim.stack(f"CRE S1 EC35 0 0 90 1000 100", f"CRE S2 EC35 0 {5.5 / 60} 270 1000 100")
+gone, seen = {}, {"S1", "S2"}
+while BS.sim.simt < 120:
+    step()
+    now = set(BS.traf.id)
+    for cs in seen - now:
+        gone[cs] = BS.sim.simt
+    seen = now
+replies["off"] = command("MARLSA STOPLOS OFF")
+sim.stack(f"CRE H1 EC35 1 0 90 1000 100", f"CRE H2 EC35 1 {5.5 / 60} 270 1000 100")
+step(120)
+command(f"MARLSA METRICS {ARGS['out']}/stop.csv")
+emit(replies=replies, gone=gone, left=sorted(BS.traf.id), cas={cs: float(BS.traf.cas[k]) for k, cs in
+     enumerate(BS.traf.id)}, messages=sim.take_messages())
+'''
+
+
+def test_case_c_early_termination_removes_aircraft_stopped_in_los(plugin_run):
+    out, tmp_path = plugin_run("stop_in_los")
+    replies = out["replies"]
+    assert "stopped in LoS on" in replies["on"] and "stopped in LoS off" in replies["off"]
+    assert "seed 7" in replies["sample_on"] and "most likely" in replies["sample_off"]
+    assert "expected ON or OFF" in replies["bad"] and "not an integer" in replies["bad_seed"]
+    # Decelerating from 100 kt at about 3.5 kt/s: a stop within about 30 s, both in the same second.
+    assert set(out["gone"]) == {"S1", "S2"} and out["gone"]["S1"] == out["gone"]["S2"] <= 45
+    assert out["left"] == ["H1", "H2"] and max(out["cas"].values()) < 1.0  # rule off: hovering on
+    with open(tmp_path / "stop.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert int(row["removed_stopped_in_los"]) == 2 and int(row["nmacs"]) == 0
+    assert float(row["hover_share"]) > 0.0
+    assert not any("advisory cycle failed" in m for m in out["messages"])
+
+
 @pytest.fixture(scope="module")
 def plugin_run(bluesky_workdir, tmp_path_factory):
     """The BlueSky sections of this module, run once in one process (one start-up instead of six);
@@ -370,7 +413,7 @@ def plugin_run(bluesky_workdir, tmp_path_factory):
     scn = out / "quirks.scn"
     scn.write_bytes("\r".join(QUIRKS_SCN).encode() + b"\r")  # CR line endings only
     sections = dict(loading=LOADING, advise=ADVISE, removals=REMOVALS, metrics=METRICS, quirks=SCENARIO_QUIRKS,
-                    bad_input=BAD_INPUT)
+                    bad_input=BAD_INPUT, stop_in_los=STOP_IN_LOS)
     results = run_sections(sections, workdir=bluesky_workdir, out=out, timeout_s=300, scn=str(scn))
 
     def get(name):

@@ -14,6 +14,7 @@ from marl_sa.ppo import (
     NonFiniteLossError,
     PPOConfig,
     RolloutBatch,
+    ValueNormalizer,
     _minibatches,
     gae,
     make_optimizer,
@@ -363,3 +364,82 @@ def test_zero_intruder_rollout():
     cfg = PPOConfig(epochs=1, minibatch_size=32)
     stats = ppo_update(model, make_optimizer(model, cfg), empty, cfg, torch.Generator())
     assert math.isfinite(stats["loss"])
+
+
+# ------------------------------------------------------------------------- the open training choices
+
+
+def test_num_minibatches_cuts_each_epoch_into_that_many():
+    counts = torch.zeros(1000, dtype=torch.long)
+    chunks = _minibatches(counts, PPOConfig(num_minibatches=128), torch.Generator().manual_seed(1))
+    assert sorted(torch.cat(chunks).tolist()) == list(range(1000))
+    assert len(chunks) == 125 and {len(c) for c in chunks} == {8}  # ceil(1000 / 128) = 8 each
+    chunks = _minibatches(torch.zeros(100_000, dtype=torch.long), PPOConfig(num_minibatches=128), torch.Generator())
+    assert len(chunks) == 128 and max(len(c) for c in chunks) == 782
+
+
+def _grads_after(cfg, loss_of):
+    """The .grad of each parameter after one update step's backward, with the optimiser's step a no-op."""
+    torch.manual_seed(0)
+    model = make_policy(SMALL)
+    batch = synthetic_batch(n=64, model=model)
+    seen = {}
+
+    class Recorder(torch.optim.SGD):
+        def step(self, closure=None):
+            for name, p in model.named_parameters():
+                seen[name] = None if p.grad is None else p.grad.clone()
+
+    ppo_update(model, Recorder(model.parameters(), lr=0.0), batch, cfg, torch.Generator().manual_seed(0))
+    return model, seen
+
+
+def test_detached_critic_leaves_the_encoder_to_the_policy_loss():
+    """critic_grad "detach": the encoder's gradient is that of the actor part alone, the value head's that of
+    the value loss; the model's values are the same numbers before and after."""
+    base = dict(epochs=1, minibatch_size=64, norm_adv=False, max_grad_norm=1e9)  # no clip: grads compare raw
+    _, detached = _grads_after(PPOConfig(critic_grad="detach", **base), None)
+    _, actor_only = _grads_after(PPOConfig(vf_coef=0.0, **base), None)
+    _, shared = _grads_after(PPOConfig(**base), None)
+    encoder = [n for n in detached if not n.startswith(("value_head", "policy_head"))]
+    assert encoder
+    for name in encoder:
+        torch.testing.assert_close(detached[name], actor_only[name])
+    assert any(not torch.allclose(shared[n], actor_only[n]) for n in encoder)  # the shared critic does reach it
+    torch.testing.assert_close(detached["value_head.weight"], shared["value_head.weight"])
+    model, _ = _grads_after(PPOConfig(critic_grad="detach", **base), None)
+    assert model.detach_critic is False  # switched back after the update
+
+
+def test_separate_clip_bounds_each_part_by_max_grad_norm():
+    cfg = PPOConfig(epochs=1, minibatch_size=64, critic_grad="separate_clip", max_grad_norm=0.5)
+    torch.manual_seed(0)
+    model = make_policy(SMALL)
+    stats = ppo_update(model, make_optimizer(model, cfg), synthetic_batch(model=model), cfg, torch.Generator())
+    assert stats["grad_norm_value"] > 0.5 and stats["grad_norm_policy"] > 0.0
+    # The gradient stepped on: each part scaled to at most 0.5, so their sum to at most 1.0.
+    _, grads = _grads_after(cfg, None)
+    total = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads.values()
+                                                  if g is not None]))
+    assert float(total) <= 1.0 + 1e-5
+
+
+def test_value_normalizer_tracks_the_returns_and_round_trips():
+    vn = ValueNormalizer(beta=0.9)
+    assert (vn.mean, vn.std) == (0.0, 1.0)
+    rng = np.random.default_rng(0)
+    vn.update(rng.normal(80.0, 20.0, 10_000))
+    assert vn.mean == pytest.approx(80.0, abs=1.0) and vn.std == pytest.approx(20.0, rel=0.05)  # debiased
+    x = np.array([0.0, 50.0, 100.0])
+    np.testing.assert_allclose(vn.denormalize(vn.normalize(x)), x)
+    again = ValueNormalizer(**vn.to_dict())
+    assert (again.mean, again.std) == (vn.mean, vn.std)
+    for _ in range(50):  # the returns move: the statistics follow within tens of updates
+        vn.update(rng.normal(20.0, 5.0, 1000))
+    assert vn.mean == pytest.approx(20.0, abs=0.5)
+
+
+@pytest.mark.parametrize("bad", [dict(critic_grad="x"), dict(lr_schedule="cosine"), dict(num_minibatches=-1)])
+def test_open_choice_values_are_checked(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        PPOConfig(**bad)

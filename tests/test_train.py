@@ -288,3 +288,84 @@ def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_argumen
     (tmp_path / "afile").write_text("")
     res = _train(tmp_path / "afile", *base, timeout=60)
     assert res.returncode != 0 and "is a file" in res.stderr and "Traceback" not in res.stderr
+
+
+# ------------------------------------------------------------------------------------------ --config
+
+
+def test_a_runs_own_config_json_trains_the_same_run(tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    res = _train(first, "--backend", "fast", "--updates", "1", "--seed", "4", "--value-norm", "true",
+                 "--critic-grad", "separate_clip", "--lookahead-s", "90")
+    assert res.returncode == 0, res.stderr[-3000:]
+    res = subprocess.run([sys.executable, "-m", "marl_sa.train", "--config", str(first / "config.json"),
+                          "--out", str(second)], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = (json.loads((d / "config.json").read_text()) for d in (first, second))
+    assert {**a, "out": None} == {**b, "out": None}
+    assert b["ppo"]["value_norm"] is True and b["lookahead_s"] == 90.0 and b["seed"] == 4
+    # The same seed and settings: the same first update.
+    ra, rb = _rows(first / "metrics.csv")[0], _rows(second / "metrics.csv")[0]
+    assert ra["lambda_return"] == rb["lambda_return"] and ra["transitions"] == rb["transitions"]
+
+
+def test_config_values_lie_under_flags_and_network_widths_are_settable(tmp_path):
+    from marl_sa.train import parse_args
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"ppo": {"lr": 0.01, "num_minibatches": 128}, "alpha_los": 2,
+                               "policy_config": {"d_model": 64, "heads": 8}, "envs": 4}))
+    args = parse_args(["--config", str(cfg), "--lr", "0.001"])
+    assert args.ppo.lr == 0.001 and args.ppo.num_minibatches == 128 and args.alpha_los == 2.0 and args.envs == 4
+    pcfg = args.policy_cfg()
+    assert (pcfg.d_model, pcfg.heads, pcfg.ffn) == (64, 8, 512)
+
+
+@pytest.mark.parametrize("content, said", [
+    ({"d_model": 64}, "unknown key(s) d_model"),
+    ({"ppo": {"lr": 0.01, "bogus": 1}}, "unknown key(s) ppo.bogus"),
+    ({"ppo": {"lr": "fast"}}, "ppo.lr must be float"),
+    ({"updates": 2.5}, "updates must be int"),
+    ({"policy_config": {"kind": "attention"}}, "policy_config.kind is 'attention' but policy is 'transformer'"),
+    ({"policy_config": {"heads": 7}}, "divisible by heads"),
+    ({"backend": "gpu"}, "backend must be one of"),
+    ({"resume": True}, "command-line choice"),
+    ({"ppo": {"critic_grad": "both"}}, "critic_grad must be one of"),
+    ([1, 2], "a config is an object"),
+])
+def test_a_bad_config_is_refused_with_what_is_wrong(tmp_path, content, said, capsys):
+    from marl_sa.train import parse_args
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps(content))
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--config", str(cfg)])
+    assert exc.value.code == 2 and said in capsys.readouterr().err
+
+
+def test_resume_refuses_a_config_that_differs_from_the_run(tmp_path):
+    out = tmp_path / "run"
+    res = _train(out, "--backend", "fast", "--updates", "1")
+    assert res.returncode == 0, res.stderr[-3000:]
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"ppo": {"value_norm": True}}))
+    res = _train(out, "--resume", "--config", str(cfg), "--updates", "2", timeout=60)
+    assert res.returncode != 0 and "--value-norm False" in res.stderr, res.stderr[-2000:]
+
+
+def test_value_norm_and_lr_schedule_reach_the_run_and_survive_a_resume(tmp_path):
+    out = tmp_path / "run"
+    res = _train(out, "--backend", "fast", "--updates", "1", "--value-norm", "true", "--lr-schedule", "linear",
+                 "--lr", "0.001")
+    assert res.returncode == 0, res.stderr[-3000:]
+    from marl_sa import checkpoint
+
+    state = checkpoint.read_training_state(out / "checkpoint_last")[1]
+    assert state["value_norm"]["weight"] > 0.0  # the statistics of update 1 are kept for the resume
+    res = _train(out, "--resume", "--updates", "3")
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = _rows(out / "metrics.csv")
+    # Linear anneal over the run's updates: 1e-3 * (1 - u / 3) for u = 0, 1, 2.
+    assert [round(float(r["lr"]), 7) for r in rows] == [0.001, round(0.001 * 2 / 3, 7), round(0.001 / 3, 7)]
+    for r in rows:
+        assert 0.0 <= float(r["hover_share"]) <= 1.0 and r["explained_variance"] != ""
