@@ -397,7 +397,9 @@ class Rollout:
 
 def make_vector_env(args: Args, seed: int):
     reward_cfg = replace(DEFAULT_REWARD_CONFIG, **{name: getattr(args, name) for name in REWARD_FIELDS})
-    config = EnvConfig(case=args.case, controller=ControllerConfig(reward=reward_cfg))
+    # Case (c)'s early termination wherever case (c) is flown, as its evaluation does.
+    config = EnvConfig(case=args.case, controller=ControllerConfig(
+        reward=reward_cfg, remove_stopped_in_los=args.case in airspace.EARLY_TERMINATION_CASES))
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
 

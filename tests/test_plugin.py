@@ -558,3 +558,35 @@ def test_local_view_keeps_distances_and_headings_true_over_a_continent():
     for got in (view.heading_deg, vel_deg):
         assert np.abs((got - grid_deg + 180) % 360 - 180).max() < 0.05
     np.testing.assert_allclose(np.hypot(*view.vel_mps.T), 100.0)
+
+
+def test_sampled_advisories_are_seeded_draws_and_greedy_ones_the_argmax():
+    import numpy as np
+    import torch
+
+    from marl_sa.policy import PolicyConfig, make_policy
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(layers=1, d_model=32, heads=4, ffn=64)
+    net = advisor.NetworkAdvisor(make_policy(cfg), "test", cfg=cfg, threads=1)
+    rng = np.random.default_rng(0)
+    n, k = 400, 3
+
+    class Tick:
+        callsigns = tuple(f"A{i}" for i in range(n))
+        ownship = rng.normal(0.0, 20.0, (n, 2)).astype(np.float32)
+        intruders = rng.normal(0.0, 5000.0, (n, k, 7)).astype(np.float32)
+        mask = np.ones((n, k), bool)
+
+    with torch.inference_mode():
+        logits, _ = net.model(torch.from_numpy(Tick.ownship), torch.from_numpy(Tick.intruders),
+                              torch.from_numpy(Tick.mask))
+    greedy = net.actions(Tick)
+    np.testing.assert_array_equal(greedy, logits.argmax(-1).numpy())
+    net.sample(7)
+    first = net.actions(Tick)
+    net.sample(7)
+    np.testing.assert_array_equal(net.actions(Tick), first)  # the same seed, the same draws
+    assert (first != greedy).any() and set(first.tolist()) == {0, 1, 2}  # a near-uniform new policy
+    net.sample(None)
+    np.testing.assert_array_equal(net.actions(Tick), greedy)
