@@ -7,12 +7,15 @@ Each arm is the paper's method (its hyperparameter table, feature |cas - desired
 with one open choice set otherwise; every arm trains each seed on the fast backend at one fixed budget,
 `--parallel` runs at a time at one torch thread each. A run already in OUT is resumed (`--resume`), a
 finished one skipped, so the command can be given again after any interruption. Each run's
-config.json and metrics.csv are in OUT/<arm>-s<seed>/.
+config.json and metrics.csv are in OUT/<arm>-s<seed>/. ``--report`` trains nothing: it prints each arm's
+training curve over its last updates (mean over updates 51-60, then mean and min-max over the seeds).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import math
 import subprocess
 import sys
 import time
@@ -48,6 +51,53 @@ def finished_updates(run_dir: Path) -> int:
     return max(0, sum(1 for line in metrics.read_text().splitlines() if line.strip()) - 1)
 
 
+# What --report reads off each run's metrics.csv: the column, its label and its format.
+REPORT = (("lambda_return", "lambda-return", ".1f"), ("calibration", "lambda-return / mean reward", ".1f"),
+          ("entropy", "entropy", ".2f"), ("speed_adherence", "adherence (rollout)", ".3f"),
+          ("hover_share", "hover share", ".3f"), ("nmacs", "NMACs / rollout", ".2f"),
+          ("explained_variance", "explained var.", ".2f"), ("update_s", "update s", ".0f"))
+
+
+def run_summary(run_dir: Path, last: int) -> dict[str, float] | None:
+    """Means over the run's last `last` updates of the REPORT columns; None for a run with no rows."""
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))[-last:]
+    if not rows:
+        return None
+    out = {}
+    for key, _, _ in REPORT:
+        if key == "calibration":
+            values = [float(r["lambda_return"]) / float(r["mean_reward"]) for r in rows if float(r["mean_reward"])]
+        else:
+            values = [float(r[key]) for r in rows if r.get(key, "") != ""]
+        out[key] = sum(values) / len(values) if values else math.nan
+    out["updates"] = int(rows[-1]["update"])
+    return out
+
+
+def report(args: argparse.Namespace) -> str:
+    lines = [f"Mean over each run's last {args.last} updates; per arm the mean over its seeds, [min, max] in brackets.",
+             "", "| arm | seeds (updates) | " + " | ".join(label for _, label, _ in REPORT) + " |",
+             "| --- | --- |" + " ---: |" * len(REPORT)]
+    for arm in args.arms:
+        runs = {seed: run_summary(Path(args.out) / f"{arm}-s{seed}", args.last) for seed in args.seeds}
+        runs = {seed: r for seed, r in runs.items() if r is not None}
+        if not runs:
+            continue
+        cells = []
+        for key, _, fmt in REPORT:
+            values = [r[key] for r in runs.values()]
+            mean = sum(values) / len(values)
+            cells.append(f"{mean:{fmt}} [{min(values):{fmt}}, {max(values):{fmt}}]" if len(values) > 1
+                         else f"{mean:{fmt}}")
+        seeds = ", ".join(f"{s} ({r['updates']})" for s, r in runs.items())
+        lines.append(f"| {arm} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
@@ -57,9 +107,14 @@ def main(argv=None) -> int:
     p.add_argument("--envs", type=int, default=8)
     p.add_argument("--horizon", type=int, default=1024)
     p.add_argument("--out", default="runs/open-choices")
+    p.add_argument("--report", action="store_true", help="print the arms' table instead of training")
+    p.add_argument("--last", type=int, default=10, help="--report: the updates averaged at each run's end")
     args = p.parse_args(argv)
-    if args.parallel < 1:
-        p.error("--parallel must be at least 1")
+    if args.parallel < 1 or args.last < 1:
+        p.error("--parallel and --last must be at least 1")
+    if args.report:
+        print(report(args))
+        return 0
     queue = [(arm, seed) for arm in args.arms for seed in args.seeds
              if finished_updates(Path(args.out) / f"{arm}-s{seed}") < args.updates]
     running: list[tuple[str, subprocess.Popen]] = []
