@@ -36,6 +36,7 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from marl_sa import airspace, geo  # noqa: E402
 from marl_sa.metrics import separation_masks  # noqa: E402
+from marl_sa.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
 from marl_sa.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
 
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -374,6 +375,7 @@ def ema(values: np.ndarray, alpha: float = EMA_ALPHA) -> np.ndarray:
 
 
 _SEED_SUFFIX = re.compile(r"-s\d+$")
+DEFAULT_LOOKAHEAD_S = DEFAULT_REWARD_CONFIG.lookahead_s
 
 
 def configuration(run_dir: Path) -> tuple[str, str]:
@@ -397,6 +399,14 @@ def configuration(run_dir: Path) -> tuple[str, str]:
             for name, default in (("alpha_v", 1.0), ("alpha_conflict", 1.0), ("alpha_los", 1.0)):
                 if cfg.get(name, default) != default:
                     key, label = f"{key}+{name}={cfg[name]:g}", f"{label}, {name} {cfg[name]:g}"
+            if cfg.get("lookahead_s", DEFAULT_LOOKAHEAD_S) != DEFAULT_LOOKAHEAD_S:
+                key, label = f"{key}+L={cfg['lookahead_s']:g}", f"{label}, L {cfg['lookahead_s']:g} s"
+            for name, value in sorted((cfg.get("policy_config") or {}).items()):
+                if name not in ("kind", "layers", "signed_speed_deviation") and value != _policy_defaults().get(name):
+                    key, label = f"{key}+{name}={value}", f"{label}, {name} {value}"
+            for name, value in sorted((cfg.get("ppo") or {}).items()):
+                if value != _ppo_defaults().get(name, value):
+                    key, label = f"{key}+{name}={value}", f"{label}, {name} {value}"
             if cfg.get("init_from"):
                 key, label = f"{key}<{cfg['init_from']}", f"{label}, from {cfg['init_from']}"
             shape = (cfg.get("envs"), cfg.get("horizon"))
@@ -407,6 +417,22 @@ def configuration(run_dir: Path) -> tuple[str, str]:
             pass
     name = _SEED_SUFFIX.sub("", run_dir.resolve().name)
     return name, name
+
+
+def _ppo_defaults() -> dict:
+    """The trainer's PPO defaults: a run's config.json records every field, and those it changed tell
+    configurations apart (imported here, not at the top: marl_sa.ppo needs torch, the episode pictures do not)."""
+    from dataclasses import asdict
+
+    from marl_sa.ppo import PPOConfig
+
+    return asdict(PPOConfig())
+
+
+def _policy_defaults() -> dict:
+    from marl_sa.policy import PolicyConfig
+
+    return PolicyConfig().to_dict()
 
 
 def read_curves(run_dir: Path) -> dict[str, np.ndarray]:

@@ -138,6 +138,19 @@ def test_ema_and_configurations(tmp_path):
     assert plots.configuration(a) == ("transformer-2/64x512", "2-layer transformer, 64 envs x 512 s")
     (a / "config.json").write_text(json.dumps(dict(cfg, envs=8, horizon=4096)))
     assert plots.configuration(a) == ("transformer-2", "2-layer transformer")
+    # And runs that set an open training choice, the look-ahead or the network's width otherwise; a run's
+    # config.json holds every PPO field, and those left at their defaults say nothing.
+    from dataclasses import asdict
+
+    from marl_sa.ppo import PPOConfig
+
+    ppo = asdict(PPOConfig())
+    (a / "config.json").write_text(json.dumps(dict(cfg, ppo=ppo, lookahead_s=120.0)))
+    assert plots.configuration(a) == ("transformer-2", "2-layer transformer")
+    (a / "config.json").write_text(json.dumps(dict(cfg, ppo=dict(ppo, value_norm=True), lookahead_s=90.0,
+                                                   policy_config={"d_model": 64, "layers": 2})))
+    assert plots.configuration(a) == ("transformer-2+L=90+d_model=64+value_norm=True",
+                                      "2-layer transformer, L 90 s, d_model 64, value_norm True")
 
 
 def test_training_curves_png(tmp_path):
