@@ -31,6 +31,11 @@ ARMS: dict[str, list[str]] = {
     "sepclip": ["--critic-grad", "separate_clip"],
     "detach": ["--critic-grad", "detach"],
     "lrlinear": ["--lr-schedule", "linear"],
+    # The remaining choices on top of value normalisation, the best arm of the first round.
+    "vnorm-mb128": ["--value-norm", "true", "--num-minibatches", "128"],
+    "vnorm-sepclip": ["--value-norm", "true", "--critic-grad", "separate_clip"],
+    "vnorm-detach": ["--value-norm", "true", "--critic-grad", "detach"],
+    "vnorm-lrlinear": ["--value-norm", "true", "--lr-schedule", "linear"],
 }
 
 
@@ -52,7 +57,8 @@ def finished_updates(run_dir: Path) -> int:
 
 
 # What --report reads off each run's metrics.csv: the column, its label and its format.
-REPORT = (("lambda_return", "lambda-return", ".1f"), ("calibration", "lambda-return / mean reward", ".1f"),
+REPORT = (("lambda_return", "lambda-return", ".1f"), ("mean_reward", "mean reward", ".3f"),
+          ("calibration", "lambda-return / mean reward", ".0f"),
           ("entropy", "entropy", ".2f"), ("speed_adherence", "adherence (rollout)", ".3f"),
           ("hover_share", "hover share", ".3f"), ("nmacs", "NMACs / rollout", ".2f"),
           ("explained_variance", "explained var.", ".2f"), ("update_s", "update s", ".0f"))
@@ -69,11 +75,11 @@ def run_summary(run_dir: Path, last: int) -> dict[str, float] | None:
         return None
     out = {}
     for key, _, _ in REPORT:
-        if key == "calibration":
-            values = [float(r["lambda_return"]) / float(r["mean_reward"]) for r in rows if float(r["mean_reward"])]
-        else:
+        if key != "calibration":
             values = [float(r[key]) for r in rows if r.get(key, "") != ""]
-        out[key] = sum(values) / len(values) if values else math.nan
+            out[key] = sum(values) / len(values) if values else math.nan
+    # The ratio of the window's means: a per-update ratio blows up in an update whose mean reward is near 0.
+    out["calibration"] = out["lambda_return"] / out["mean_reward"] if out["mean_reward"] else math.nan
     out["updates"] = int(rows[-1]["update"])
     return out
 
@@ -100,7 +106,8 @@ def report(args: argparse.Namespace) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), metavar="ARM",
+                   help=f"the arms to train (default all: {', '.join(ARMS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one torch thread each)")
     p.add_argument("--updates", type=int, default=60)
