@@ -3,9 +3,9 @@
     python experiments/reproduce.py [--configs experiments/configs/*.json] [--scale paper|reduced]
         [--backend fast|bluesky] [--episodes 1000] [--out runs/reproduce]
 
-Each config (one JSON per run: policy, layers, seed, updates, envs, horizon; optionally
-``"signed_speed_deviation": true``, not the paper's ownship feature) is trained with
-``python -m marl_sa.train`` into OUT/<config name> (resumed if it was interrupted), then every trained
+Each config (one JSON per run, a ``python -m marl_sa.train --config`` file: policy, layers, seed,
+updates, envs, horizon and any other setting of the trainer) is trained with
+``python -m marl_sa.train --config`` into OUT/<config name> (resumed if it was interrupted), then every trained
 policy is evaluated in BlueSky with ``python -m marl_sa.evaluate`` on cases a, b, c and the training
 sector beside the ``none`` and ``mvp`` baselines; the paper's results table (tab:model-safety) is written
 to OUT/evaluate/summary.md and its training-curves figure (fig:training-metrics) to OUT/curves.png.
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -32,7 +31,7 @@ def run(*args: str) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--configs", nargs="+", default=sorted(glob.glob(str(HERE / "configs" / "*.json"))))
+    p.add_argument("--configs", nargs="+", default=sorted(glob.glob(str(HERE / "configs" / "*-s[0-9].json"))))
     p.add_argument("--scale", choices=("paper", "reduced"), default="paper")
     p.add_argument("--backend", choices=("fast", "bluesky"), default="fast")
     p.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per case")
@@ -43,16 +42,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     runs = []
     for path in args.configs:
-        cfg = json.loads(Path(path).read_text())
-        if args.scale == "reduced":
-            cfg.update(REDUCED)
         name = Path(path).stem
         run_dir = out / name
-        train = ["marl_sa.train", "--policy", cfg["policy"], "--layers", str(cfg["layers"]),
-                 "--seed", str(cfg["seed"]), "--updates", str(cfg["updates"]), "--envs", str(cfg["envs"]),
-                 "--horizon", str(cfg["horizon"]), "--backend", args.backend, "--out", str(run_dir)]
-        if cfg.get("signed_speed_deviation", False):
-            train.append("--signed-speed-deviation")
+        # The trainer reads the whole file (an unknown key is its error); --scale and --backend lie over it.
+        train = ["marl_sa.train", "--config", str(path), "--backend", args.backend, "--out", str(run_dir)]
+        if args.scale == "reduced":
+            train += [f"--{k}={v}" for k, v in REDUCED.items()]
         if (run_dir / "checkpoint_last.safetensors").exists():
             train.append("--resume")
         if not (run_dir / "policy.safetensors").exists():

@@ -369,3 +369,15 @@ def test_value_norm_and_lr_schedule_reach_the_run_and_survive_a_resume(tmp_path)
     assert [round(float(r["lr"]), 7) for r in rows] == [0.001, round(0.001 * 2 / 3, 7), round(0.001 / 3, 7)]
     for r in rows:
         assert 0.0 <= float(r["hover_share"]) <= 1.0 and r["explained_variance"] != ""
+
+
+def test_every_shipped_config_is_a_valid_config_file():
+    from marl_sa.train import parse_args
+
+    configs = sorted((REPO / "experiments" / "configs").rglob("*.json"))
+    assert any(p.name == "recipe.json" for p in configs)
+    for path in configs:
+        args = parse_args(["--config", str(path)])
+        assert args.updates >= 1, path
+    recipe = parse_args(["--config", str(REPO / "experiments" / "configs" / "recipe.json"), "--seed", "2"])
+    assert recipe.ppo.value_norm and recipe.ppo.clip_vloss and recipe.seed == 2 and recipe.horizon == 4096
