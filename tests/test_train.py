@@ -381,3 +381,4 @@ def test_every_shipped_config_is_a_valid_config_file():
         assert args.updates >= 1, path
     recipe = parse_args(["--config", str(REPO / "experiments" / "configs" / "recipe.json"), "--seed", "2"])
     assert recipe.ppo.value_norm and recipe.ppo.clip_vloss and recipe.seed == 2 and recipe.horizon == 4096
+    assert recipe.ppo.num_minibatches == 128
