@@ -16,6 +16,11 @@ import numpy as np
 from marl_sa.units import H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
 
 ADHERENCE_TOL_MPS = 10.0 * KT_TO_MPS  # |cas - desired| within 10 kt counts as adhering to the desired speed
+# Policies hold exactly 10 kt off their desired CAS (two 5 kt advisory steps), so a bare `<=` on the boundary is
+# decided by rounding: 1e-15 m/s of float noise, and up to 6e-5 m/s where one speed came through BlueSky's
+# rounded knot (0.514444 m/s, 4.4e-7 m/s per kt below 1852/3600) and the other through ours. The margin is
+# well above both and still 0.002 kt, far below the 5 kt step: a deviation within it of the boundary is on it.
+ADHERENCE_MARGIN_MPS = 1e-3
 HOVER_CAS_MPS = 5.0 * KT_TO_MPS  # below 5 kt CAS an aircraft counts as hovering (one advisory step from 0)
 
 # Causes of removal that every row reports, 0 when none happened, so tables of runs line up.
@@ -324,6 +329,18 @@ def _callsign_pairs(callsigns: Sequence[str], mask: np.ndarray,
     return sorted(tuple(sorted((callsigns[i], callsigns[j]))) for i, j in zip(rows, cols, strict=True))
 
 
+def adherent(speed_deviation_mps, tol_mps: float = ADHERENCE_TOL_MPS) -> np.ndarray:
+    """Per aircraft, whether |cas - desired| (m/s, signed or absolute) is within tol_mps, the boundary
+    included: <= tol_mps + ADHERENCE_MARGIN_MPS, so that no rounding decides an aircraft held on it."""
+    return np.less_equal(np.abs(speed_deviation_mps), tol_mps + ADHERENCE_MARGIN_MPS)
+
+
+def adherent_strict(speed_deviation_mps, tol_mps: float = ADHERENCE_TOL_MPS) -> np.ndarray:
+    """Per aircraft, whether |cas - desired| (m/s, signed or absolute) is strictly inside tol_mps, the boundary
+    excluded: < tol_mps - ADHERENCE_MARGIN_MPS, so that no rounding decides an aircraft held on it."""
+    return np.less(np.abs(speed_deviation_mps), tol_mps - ADHERENCE_MARGIN_MPS)
+
+
 class EpisodeMetrics:
     """Accumulates the paper's metrics over one episode (or one replayed scenario), keyed by callsign.
 
@@ -352,6 +369,7 @@ class EpisodeMetrics:
         self._sim_time_s = 0.0
         self._aircraft_s = 0.0
         self._adherent_aircraft_s = 0.0
+        self._strict_aircraft_s = 0.0
         self._hover_aircraft_s = 0.0
         self._density = 0
 
@@ -409,8 +427,9 @@ class EpisodeMetrics:
         self._los_time_s += dt_s * len(los_pairs)
         self._sim_time_s += dt_s
         self._aircraft_s += dt_s * n
-        adherent = np.less_equal(speed_deviation_mps, self.adherence_tol_mps)
-        self._adherent_aircraft_s += dt_s * np.count_nonzero(adherent)
+        tol_mps = self.adherence_tol_mps
+        self._adherent_aircraft_s += dt_s * np.count_nonzero(adherent(speed_deviation_mps, tol_mps))
+        self._strict_aircraft_s += dt_s * np.count_nonzero(adherent_strict(speed_deviation_mps, tol_mps))
         self._hover_aircraft_s += dt_s * np.count_nonzero(np.less(cas_mps, HOVER_CAS_MPS))
         if n > self._density:
             self._density = n
@@ -428,17 +447,20 @@ class EpisodeMetrics:
         """The metrics so far as one table row.
 
         nmacs: distinct callsign pairs ever in NMAC; los_time_s: sum of dt_s times the pairs in LoS;
-        speed_adherence: share of aircraft-seconds within ADHERENCE_TOL_MPS of the desired CAS (NaN
-        without aircraft-seconds); density: most aircraft in one update; aircraft: distinct callsigns;
-        sim_time_s: sum of dt_s; hover_share: share of aircraft-seconds below HOVER_CAS_MPS (NaN without
-        aircraft-seconds); removed_<cause>: aircraft removed for each cause.
+        speed_adherence: share of aircraft-seconds within ADHERENCE_TOL_MPS of the desired CAS, the boundary
+        included (`adherent`; NaN without aircraft-seconds); speed_adherence_strict: the same share strictly
+        inside, the boundary excluded (`adherent_strict`); density: most aircraft in one update; aircraft:
+        distinct callsigns; sim_time_s: sum of dt_s; hover_share: share of aircraft-seconds below HOVER_CAS_MPS
+        (NaN without aircraft-seconds); removed_<cause>: aircraft removed for each cause.
         """
         adherence = self._adherent_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
+        strict = self._strict_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
         hover = self._hover_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
         row: dict[str, float | int] = {
             "nmacs": len(self._nmac_pairs),
             "los_time_s": self._los_time_s,
             "speed_adherence": adherence,
+            "speed_adherence_strict": strict,
             "density": self._density,
             "aircraft": len(self._callsigns),
             "sim_time_s": self._sim_time_s,

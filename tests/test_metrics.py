@@ -5,12 +5,72 @@ import math
 import numpy as np
 import pytest
 
-from marl_sa.metrics import ADHERENCE_TOL_MPS, EpisodeMetrics, StepEvents, separation_masks
-from marl_sa.units import H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa import fastsim
+from marl_sa.metrics import (
+    ADHERENCE_MARGIN_MPS,
+    ADHERENCE_TOL_MPS,
+    EpisodeMetrics,
+    StepEvents,
+    adherent,
+    adherent_strict,
+    separation_masks,
+)
+from marl_sa.units import FT_TO_M, H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
 
 
 def test_adherence_tolerance_is_ten_knots():
     assert ADHERENCE_TOL_MPS == pytest.approx(10.0 * 1852.0 / 3600.0)
+
+
+def ten_knot_deviations_mps() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(cas, desired) in m/s held exactly 10 kt apart, as the policies hold them, 10 kt slow or fast, each
+    through another float path: our knot, BlueSky's (0.514444 m/s), the two mixed, two 5 kt advisory steps,
+    BlueSky's CAS->TAS->CAS round trip."""
+    kt_bs = fastsim.BLUESKY_KT_MPS
+    atm = fastsim.atmosphere(1500 * FT_TO_M)
+
+    def round_trip(cas_mps):
+        return fastsim.tas_to_cas(fastsim.cas_to_tas(cas_mps, atm), atm)
+
+    desired_kt = np.arange(20.0, 137.0)  # every whole-knot desired CAS an EC35 flies
+    paths = {
+        "our knot": (desired_kt * KT_TO_MPS, (desired_kt - 10) * KT_TO_MPS),
+        "BlueSky knot": (desired_kt * kt_bs, (desired_kt - 10) * kt_bs),
+        "ours - BlueSky's": (desired_kt * KT_TO_MPS, (desired_kt - 10) * kt_bs),
+        "BlueSky's - ours": (desired_kt * kt_bs, (desired_kt - 10) * KT_TO_MPS),
+        "two advisory steps": (desired_kt * kt_bs, desired_kt * kt_bs - 5 * KT_TO_MPS - 5 * KT_TO_MPS),
+        "TAS round trip": (round_trip(desired_kt * kt_bs), round_trip(desired_kt * kt_bs - 2 * 5 * KT_TO_MPS)),
+    }
+    below = {f"{name}, 10 kt slow": (lo, hi) for name, (hi, lo) in paths.items()}
+    return below | {f"{name}, 10 kt fast": (hi, lo) for name, (hi, lo) in paths.items()}
+
+
+def test_ten_knots_off_is_adherent_and_not_strictly_whatever_the_float_path():
+    seen_both_sides = set()
+    for name, (cas, desired) in ten_knot_deviations_mps().items():
+        deviation = cas - desired
+        seen_both_sides |= set(np.sign(np.abs(deviation) - ADHERENCE_TOL_MPS))
+        # Signed as the ownship feature holds it, absolute as the controller does, float32 as a training batch.
+        for dev in (deviation, np.abs(deviation), deviation.astype(np.float32)):
+            assert adherent(dev).all(), name
+            assert not adherent_strict(dev).any(), name
+        # What an episode reports, through the same float path.
+        m = EpisodeMetrics()
+        m.update([f"A{k}" for k in range(cas.size)], np.arange(cas.size * 2.0).reshape(-1, 2) * 1e6, None,
+                 cas, desired)
+        row = m.as_row()
+        assert (row["speed_adherence"], row["speed_adherence_strict"]) == (1.0, 0.0), name
+    assert seen_both_sides >= {-1.0, 1.0}, "the paths land on both sides of the bare 10 kt"
+
+
+def test_adherence_boundary_margin():
+    tol = ADHERENCE_TOL_MPS
+    assert 1e-4 < ADHERENCE_MARGIN_MPS < 0.01 * KT_TO_MPS  # above BlueSky's knot rounding, far below a knot
+    dev = np.array([0.0, tol - 2 * ADHERENCE_MARGIN_MPS, tol, tol + 2 * ADHERENCE_MARGIN_MPS, 20 * KT_TO_MPS])
+    np.testing.assert_array_equal(adherent(dev), [True, True, True, False, False])
+    np.testing.assert_array_equal(adherent_strict(dev), [True, True, False, False, False])
+    np.testing.assert_array_equal(adherent(-dev), adherent(dev))
+    np.testing.assert_array_equal(adherent_strict(-dev), adherent_strict(dev))
 
 
 def test_separation_masks_horizontal_rule():
@@ -85,6 +145,7 @@ def test_episode_metrics_hand_count():
         "nmacs": 1,
         "los_time_s": 7.0 + 3.0,
         "speed_adherence": (aircraft_s - 10) / aircraft_s,  # only B misses, in all 10 updates
+        "speed_adherence_strict": (aircraft_s - 10) / aircraft_s,  # no one on the 10 kt boundary
         "density": 5,
         "aircraft": 5,
         "sim_time_s": 10.0,
@@ -95,10 +156,11 @@ def test_episode_metrics_hand_count():
         "removed_stopped_in_los": 0,
         "removed_left_sector": 1,
     }
-    assert list(row)[:11] == [
+    assert list(row)[:12] == [
         "nmacs",
         "los_time_s",
         "speed_adherence",
+        "speed_adherence_strict",
         "density",
         "aircraft",
         "sim_time_s",
@@ -129,8 +191,9 @@ def test_episode_metrics_weights_by_dt_and_uses_altitude():
 def test_episode_metrics_empty():
     m = EpisodeMetrics()
     row = m.as_row()
-    assert math.isnan(row["speed_adherence"]) and math.isnan(row["hover_share"])
-    assert {k: v for k, v in row.items() if k not in ("speed_adherence", "hover_share")} == {
+    shares = ("speed_adherence", "speed_adherence_strict", "hover_share")
+    assert all(math.isnan(row[k]) for k in shares)
+    assert {k: v for k, v in row.items() if k not in shares} == {
         "nmacs": 0,
         "los_time_s": 0.0,
         "density": 0,
