@@ -252,8 +252,8 @@ class FastVectorEnv:
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
         self._centre: tuple[float, float] | None = None  # every plan's centre, when they share one
         # EpisodeMetrics' sums, per environment.
-        self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_hover_s = (
-            np.zeros(n_envs) for _ in range(5))
+        self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_strict_s, self._m_hover_s = (
+            np.zeros(n_envs) for _ in range(6))
         self._m_density = np.zeros(n_envs, dtype=np.int64)
         self._m_removed = np.zeros((n_envs, len(_CAUSES)), dtype=np.int64)
         self._m_nmac_pairs: list[set] = [set() for _ in range(n_envs)]
@@ -387,7 +387,9 @@ class FastVectorEnv:
         self._n_created[k] = 0
         for flags in (self._active, self._lnav, self._seen, self._lnav_seen):
             flags[k] = False
-        self._m_los_s[k] = self._m_sim_s[k] = self._m_aircraft_s[k] = self._m_adherent_s[k] = self._m_hover_s[k] = 0.0
+        for sums in (self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_strict_s,
+                     self._m_hover_s):
+            sums[k] = 0.0
         self._m_density[k] = 0
         self._m_removed[k] = 0
         self._m_nmac_pairs[k] = set()
@@ -554,9 +556,11 @@ class FastVectorEnv:
         self._m_aircraft_s[sub] += n
         self._m_density[sub] = np.maximum(self._m_density[sub], n)
         abs_deviation = np.abs(cas - desired)  # once for the adherence and the reward, as the controller does
-        adherent = np.bincount(env_of, abs_deviation <= self._m_tol_mps, minlength=self.n_envs)
+        adherent = np.bincount(env_of, metrics.adherent(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
+        strict = np.bincount(env_of, metrics.adherent_strict(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
         los_pairs = 0.5 * np.bincount(env_of, los.sum(axis=1), minlength=self.n_envs)
         self._m_adherent_s[sub] += adherent[sub]
+        self._m_strict_s[sub] += strict[sub]
         self._m_hover_s[sub] += np.bincount(env_of, cas < HOVER_CAS_MPS, minlength=self.n_envs)[sub]
         self._m_los_s[sub] += los_pairs[sub]
         in_nmac = nmac.any(axis=1)
@@ -616,6 +620,7 @@ class FastVectorEnv:
             "nmacs": len(self._m_nmac_pairs[k]),
             "los_time_s": float(self._m_los_s[k]),
             "speed_adherence": float(self._m_adherent_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
+            "speed_adherence_strict": float(self._m_strict_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
             "density": int(self._m_density[k]),
             "aircraft": int(self._seen[k].sum()),
             "sim_time_s": float(self._m_sim_s[k]),

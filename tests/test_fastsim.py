@@ -391,7 +391,7 @@ def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease
     fast = run_random(FastVectorEnv(3, 7, config), n_steps, p_decrease)
     ref = run_random(FastVectorEnv(3, 7, config, reference=True), n_steps, p_decrease)
     assert same_batch(fast[0][0], ref[0][0])
-    causes, n_final, n_episodes = set(), 0, 0
+    causes, n_final, n_episodes, on_boundary = set(), 0, 0, False
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
         assert np.array_equal(f.rewards, r.rewards), t
         assert np.array_equal(f.terminated, r.terminated) and np.array_equal(f.truncated, r.truncated), t
@@ -401,10 +401,13 @@ def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease
         causes |= {c for _, _, c, _ in f_rem}
         n_final += len(f.final.callsigns)
         n_episodes += len(f.episodes)
-    expected = {"default": {"causes": {"nmac"}}, "time limit": {"finals": 1, "episodes": 3},
+        # Aircraft-seconds exactly 10 kt off (two 5 kt steps): the two adherences part, in both paths alike.
+        on_boundary |= any(ep["speed_adherence_strict"] < ep["speed_adherence"] for ep in f.episodes)
+    expected = {"default": {"causes": {"nmac"}}, "time limit": {"finals": 1, "episodes": 3, "on_boundary": True},
                 "deadline": {"causes": {"eta"}}, "stop in LoS": {"causes": {"stopped_in_los"}}}[name]
     assert expected.get("causes", set()) <= causes
     assert n_final >= expected.get("finals", 0) and n_episodes >= expected.get("episodes", 0)
+    assert on_boundary or not expected.get("on_boundary")
 
 
 def test_batched_tick_is_the_shared_controller_on_constructed_events():
@@ -540,8 +543,9 @@ def test_episodes_end_by_time_limit_and_restart():
         if not step.episodes:
             assert not step.truncated.any()
     assert len(seen) >= 4 and {ep["env"] for ep in seen} == {0, 1}
-    assert set(seen[0]) >= {"nmacs", "los_time_s", "speed_adherence", "density", "aircraft", "sim_time_s",
-                            "removed_destination", "removed_eta", "removed_nmac", "env_seed", "episode", "env"}
+    assert set(seen[0]) >= {"nmacs", "los_time_s", "speed_adherence", "speed_adherence_strict", "density",
+                            "aircraft", "sim_time_s", "removed_destination", "removed_eta", "removed_nmac",
+                            "env_seed", "episode", "env"}
 
 
 def one_route_plan(*flights) -> airspace.EpisodePlan:
