@@ -16,6 +16,9 @@ from pathlib import Path
 from marl_sa.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
 
 EXIT_USAGE = 2
+# One set's worth: the paper scores 1000 episodes per case, and 100 times that is about 0.5 GB of files and
+# several minutes of writing. A mistyped count beyond it would fill the disk, one file at a time, unannounced.
+MAX_EPISODES = 100_000
 
 
 class UsageError(Exception):
@@ -36,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"Generator version {GENERATOR_VERSION}. Files hold no simulator settings (DT, ASAS, ...).",
     )
     parser.add_argument("--case", required=True, choices=CASES, help="which sector structure")
-    parser.add_argument("--episodes", required=True, type=int, metavar="N", help="number of files, N >= 1")
+    parser.add_argument("--episodes", required=True, type=int, metavar="N",
+                        help=f"number of files, 1 <= N <= {MAX_EPISODES} (about 5 kB each)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the set, >= 0 (default 0)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR",
                         help="output folder, created if missing; files of the same names are replaced")
@@ -72,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.episodes < 1:
             raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+        if args.episodes > MAX_EPISODES:
+            raise UsageError(f"--episodes {args.episodes} is more than the {MAX_EPISODES} files one set may hold: "
+                             f"give at most {MAX_EPISODES}, or write further sets with other --seed values")
         if args.seed < 0:
             raise UsageError(f"--seed must be a non-negative integer, got {args.seed}")
         _check_out_dir(args.out)
