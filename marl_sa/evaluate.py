@@ -30,6 +30,10 @@ marl_sa.airspace), else 4 h of simulated time. Outputs in ``--out``:
 - ``summary.csv`` and ``summary.md``: mean +- std (population) of NMACs, speed adherence and LoS time per
   case and density bin, per case and overall, one column group per policy;
 - ``logs/worker-<k>.log``: what BlueSky printed in each worker.
+
+Exit status: 0 when every row of episodes.csv is ok; 1 when any row failed (its status says why) or a
+policy could not be loaded; 2 for bad arguments or input; 130 when interrupted (rerun to resume). Worker
+processes die with the evaluation: killing it leaves none behind.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from marl_sa import airspace
+from marl_sa.procs import die_with_parent
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -63,8 +68,11 @@ ETA_BUFFER_S = 20.0 * 60.0  # the plugin removes an aircraft this long after its
 TIME_LIMIT_MARGIN_S = 5.0 * 60.0
 TRACKS_AUTO_MAX = 50  # tracks are on by default for batches of up to this many episodes
 STALL_STEPS = 200  # steps without simulated time advancing: the file held or quit the simulation
-# A worker that returns nothing for this long is hung (BlueSky runs at hundreds of steps/s; 20 is a floor).
-WALL_GUARD_BASE_S, WALL_GUARD_MIN_STEPS_PER_S = 120.0, 20.0
+# A worker says how far its simulation has got every PROGRESS_S of wall time. One whose simulated time has not
+# advanced for WALL_GUARD_BASE_S (plus an allowance for stacking a long file's commands, which happens inside
+# single steps) is hung; one that advances, however slowly, is not.
+PROGRESS_S = 5.0
+WALL_GUARD_BASE_S, WALL_GUARD_PER_COMMAND_S = 120.0, 0.01
 BASELINES = ("none", "mvp")
 # A file that sets up BlueSky's own conflict detection or resolution runs in a BlueSky of its own, started
 # for it and retired after it: BlueSky's reset leaves some of that state behind (MVP's RMETHH/RMETHV switches
@@ -285,11 +293,12 @@ def _quote(text: str) -> str:
     return f'"{text}"' if re.search(r"[\s,]", text) else text
 
 
-def run_episode(simulation, job: dict) -> dict:
+def run_episode(simulation, job: dict, progress=None) -> dict:
     """Replay one scenario in this process's BlueSky; returns the plugin's metrics or an error.
 
     ``simulation`` is a :class:`marl_sa.sim.Simulation`; ``job`` holds the policy spec, the commands
     ``[(time_s, line_no, text)]``, the time limit, the track and metrics paths and ``strict``.
+    ``progress(sim_time_s)``, if given, is called every ``job["progress_s"]`` (default PROGRESS_S) of wall time.
     """
     from marl_sa import sim
 
@@ -339,6 +348,8 @@ def run_episode(simulation, job: dict) -> dict:
     limit_s = job["time_limit_s"]
     last_t, stalled = -1.0, 0
     error = None
+    progress_s = float(job.get("progress_s", PROGRESS_S))
+    next_progress = time.perf_counter() + progress_s
     while True:
         now = simulation.time_s()
         while i < n_cmd and commands[i].time_s <= now:
@@ -349,6 +360,9 @@ def run_episode(simulation, job: dict) -> dict:
         if error:
             break
         now = simulation.time_s()
+        if progress is not None and time.perf_counter() >= next_progress:
+            progress(now)
+            next_progress = time.perf_counter() + progress_s
         stalled = stalled + 1 if now <= last_t else 0
         last_t = now
         if stalled >= STALL_STEPS:
@@ -382,8 +396,11 @@ def run_episode(simulation, job: dict) -> dict:
     return result
 
 
-def _worker_main(conn, workdir: str, log_path: str, plugins: tuple[str, ...] = ()) -> None:
+def _worker_main(conn, workdir: str, log_path: str, plugins: tuple[str, ...] = (), parent_pid: int | None = None
+                 ) -> None:
     """A worker process: one BlueSky, episodes in, results out, until told to stop or the pipe closes."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     # The workers are the parallelism: a policy's torch threads beyond one only fight BlueSky and each
     # other for the cores (measured: a 1-layer network's tick took 5 to 10 times longer with 2 threads
@@ -413,7 +430,7 @@ def _worker_main(conn, workdir: str, log_path: str, plugins: tuple[str, ...] = (
                 break
             job["metrics_path"] = str(Path(tmp) / "metrics.csv")
             try:
-                result = run_episode(simulation, job)
+                result = run_episode(simulation, job, progress=lambda t: conn.send(("progress", t)))
             except Exception as exc:
                 import traceback
 
@@ -438,8 +455,10 @@ class _Worker:
     process: mp.Process
     conn: object
     ready: bool = False
-    job: dict | None = None
+    job: tuple | None = None
     started_s: float = 0.0
+    sim_time_s: float = -1.0  # how far the job's simulation has got, as last reported
+    advanced_s: float = 0.0  # when (monotonic) it last advanced
     episodes: int = 0
     ran_alone: bool = False  # it ran a file that needs a BlueSky of its own: it takes no other
 
@@ -525,8 +544,8 @@ def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | N
 
 def _spawn(ctx, k: int, workdir: Path, logs: Path, plugins: tuple[str, ...]) -> _Worker:
     parent, child = ctx.Pipe()
-    p = ctx.Process(target=_worker_main, args=(child, str(workdir), str(logs / f"worker-{k}.log"), plugins),
-                    name=f"marl-sa-eval-{k}", daemon=True)
+    p = ctx.Process(target=_worker_main, args=(child, str(workdir), str(logs / f"worker-{k}.log"), plugins,
+                                               os.getpid()), name=f"marl-sa-eval-{k}", daemon=True)
     p.start()
     child.close()
     return _Worker(k, p, parent)
@@ -549,20 +568,38 @@ def _stop(workers: Iterable[_Worker]) -> None:
 
 
 def _poll(w: _Worker, ready: list) -> tuple[str, object] | None:
-    """What a worker has to say: ("ready" | "done" | "init_failed", payload), ("lost", why), or None."""
-    if w.conn in ready or w.process.sentinel in ready:
+    """What a worker has to say: ("ready" | "done" | "init_failed", payload), ("lost", why), or None.
+
+    Progress reports are taken here and never returned."""
+    while w.conn in ready or w.process.sentinel in ready:
         if w.conn.poll():
             with contextlib.suppress(EOFError, OSError):
-                return w.conn.recv()
+                kind, payload = w.conn.recv()
+                if kind != "progress":
+                    return kind, payload
+                if payload > w.sim_time_s:
+                    w.sim_time_s, w.advanced_s = float(payload), time.monotonic()
+                continue
+        if w.process.is_alive() and w.process.sentinel not in ready:
+            break
         w.process.join(1.0)
-        return "lost", f"the worker process died (exit code {w.process.exitcode})"
-    if w.job is not None and time.monotonic() - w.started_s > _wall_guard_s(w.job[2]["time_limit_s"]):
-        return "lost", f"no result after {time.monotonic() - w.started_s:.0f} s of wall time (hung)"
+        return "lost", f"the worker process died (exit code {w.process.exitcode})" + _reached(w)
+    if w.job is not None and time.monotonic() - w.advanced_s > _wall_guard_s(w.job[2]):
+        return "lost", (f"hung: its simulated time did not advance for {time.monotonic() - w.advanced_s:.0f} s "
+                        "of wall time" + _reached(w))
     return None
 
 
-def _wall_guard_s(limit_s: float) -> float:
-    return WALL_GUARD_BASE_S + limit_s / WALL_GUARD_MIN_STEPS_PER_S
+def _reached(w: _Worker) -> str:
+    if w.job is None:
+        return ""
+    limit = w.job[2]["time_limit_s"]
+    return (f" (simulated {w.sim_time_s:.0f} of {limit:.0f} s when last heard of)" if w.sim_time_s >= 0
+            else " (before its first progress report)")
+
+
+def _wall_guard_s(job: dict) -> float:
+    return WALL_GUARD_BASE_S + len(job["commands"]) * WALL_GUARD_PER_COMMAND_S
 
 
 def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n_workers: int,
@@ -603,7 +640,8 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
                 w.job = pending.pop(k)
                 w.episodes += 1
                 w.ran_alone |= w.job[2]["fresh"]
-                w.started_s = time.monotonic()
+                w.started_s = w.advanced_s = time.monotonic()
+                w.sim_time_s = -1.0
                 try:
                     w.conn.send(w.job[2])
                 except OSError:  # it died since it said ready: the episode goes to another worker
@@ -612,7 +650,7 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
             busy = [w for w in workers.values() if w.job is not None or not w.ready]
             if not busy:
                 break
-            timeout = min((w.started_s + _wall_guard_s(w.job[2]["time_limit_s"]) - time.monotonic()
+            timeout = min((w.advanced_s + _wall_guard_s(w.job[2]) - time.monotonic()
                            for w in busy if w.job is not None), default=60.0)
             ready = wait_for([w.conn for w in busy] + [w.process.sentinel for w in busy],
                              timeout=max(0.1, timeout))
@@ -667,6 +705,7 @@ def _scenario_job(policy: Policy, scenario: Scenario, args, tracks: bool, out: P
         policy_spec=policy.spec,
         commands=[(c.time_s, c.line_no, c.text) for c in scenario.commands],
         time_limit_s=limit,
+        progress_s=PROGRESS_S,
         strict=not args.lenient,
         bluesky_seed=zlib.crc32(scenario.name.encode()),
         fresh=any(part.split()[0].upper() in CDR_COMMANDS for c in scenario.commands
@@ -770,7 +809,11 @@ def evaluate(args) -> int:
         return EXIT_INTERRUPTED
     for tag, msg in run.broken_policies.items():
         print(f"error: policy {tag} could not be loaded in BlueSky: {msg}", file=sys.stderr)
-    return EXIT_FAILED if run.broken_policies else EXIT_OK
+    failed = sum(r["status"] != "ok" for r in rows)
+    if failed:
+        print(f"error: {failed} of the {len(rows)} rows of {rows_path} failed (see their status column)",
+              file=sys.stderr)
+    return EXIT_FAILED if run.broken_policies or failed else EXIT_OK
 
 
 # --------------------------------------------------------------------------------------- summaries

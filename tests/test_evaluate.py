@@ -129,7 +129,7 @@ def ticks_where(distance_m, t_max_s: int = 5000) -> np.ndarray:
 
 
 def test_every_row_is_written_and_the_good_files_are_ok(batch):
-    assert batch["code"] == E.EXIT_OK
+    assert batch["code"] == E.EXIT_FAILED  # the broken files are failed rows: the run says so in its exit status
     assert len(batch["rows"]) == 2 * (len(SCENARIOS) + 1)
     for policy in ("none", "mvp"):
         for name in ("headon", "headon_again", "crossing", "merge"):
@@ -289,7 +289,7 @@ def test_resume_skips_what_is_done(batch, tmp_path, bluesky_workdir):
     shutil.copy(scen / "crossing.scn", extra / "crossing_later.scn")
     code = E.evaluate(cli_args(policy=["none"], scenarios=[str(scen), str(extra)], out=out, workers=1,
                                bluesky_dir=bluesky_workdir))
-    assert code == E.EXIT_OK
+    assert code == E.EXIT_FAILED  # the batch's failed rows are still in the folder
     after = (out / "episodes.csv").read_text()
     assert after.startswith(before)
     new = list(csv.DictReader(after[len(before):].splitlines(), fieldnames=E.COLUMNS))
@@ -504,12 +504,109 @@ def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_pat
     (scen / "b_hang.scn").write_text("00:00:05.00>HANG\n")
     write_scenarios(scen, ["headon"])
     monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 20.0)
+    monkeypatch.setattr(E, "PROGRESS_S", 0.0)  # a report every step: the row says where it stopped
     code = E.evaluate(cli_args(policy=["none"], scenarios=[str(scen / n) for n in ("a_crash.scn", "b_hang.scn",
                                                                                       "headon.scn")],
                                out=tmp_path / "out", workers=1, plugins="TESTFAULTS", bluesky_dir=workdir,
                                time_limit=60))
-    assert code == E.EXIT_OK
+    assert code == E.EXIT_FAILED
     rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
-    assert rows["a_crash"]["status"] == "failed: the worker process died (exit code 3)"
-    assert rows["b_hang"]["status"].startswith("failed: no result after")
+    assert rows["a_crash"]["status"].startswith("failed: the worker process died (exit code 3)")
+    assert rows["b_hang"]["status"].startswith("failed: hung: its simulated time did not advance for 2")
+    assert rows["b_hang"]["status"].endswith("(simulated 5 of 60 s when last heard of)")
     assert rows["headon"]["status"] == "ok"
+
+
+SLOW_PLUGIN = r'''
+""" A BlueSky plugin for tests: SLOW makes every simulated second take 0.2 s of wall time. """
+import time
+
+from bluesky import core, stack
+
+slow = [False]
+
+
+def init_plugin():
+    return {'plugin_name': 'TESTSLOW', 'plugin_type': 'sim'}
+
+
+@core.timed_function(name='TESTSLOW', dt=1.0)
+def update():
+    if slow[0]:
+        time.sleep(0.2)
+
+
+@stack.command(name='SLOW')
+def slow_on():
+    slow[0] = True
+'''
+
+
+@pytest.mark.slow
+def test_a_slow_but_advancing_worker_is_not_hung(tmp_path, monkeypatch):
+    # A large file can take minutes of wall time; what makes a worker hung is simulated time that stands still.
+    workdir = tmp_path / "bluesky"
+    (workdir / "plugins").mkdir(parents=True)
+    (workdir / "plugins" / "testslow.py").write_text(SLOW_PLUGIN)
+    scen = tmp_path / "scn"
+    scen.mkdir()
+    (scen / "slow.scn").write_text("00:00:00.00>SLOW\n" + "\n".join(flight("S1", 0, [(0, 0), (30, 0)])) + "\n")
+    monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 1.5)
+    monkeypatch.setattr(E, "PROGRESS_S", 0.3)
+    code = E.evaluate(cli_args(policy=["none"], scenarios=[str(scen)], out=tmp_path / "out", workers=1,
+                               plugins="TESTSLOW", bluesky_dir=workdir, time_limit=30))
+    rows = E.read_rows(tmp_path / "out" / "episodes.csv")
+    assert code == E.EXIT_OK and rows[0]["status"] == "ok", rows[0]["status"]
+    assert rows[0]["ended"] == "time_limit" and float(rows[0]["wall_s"]) > 3 * E.WALL_GUARD_BASE_S
+
+
+
+def _stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state first), None when gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def _running(pid: int) -> bool:
+    fields = _stat(pid)
+    return fields is not None and fields[0] != "Z"
+
+
+def _cpu_s(pid: int) -> float:
+    fields = _stat(pid)
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK") if fields else 0.0
+
+
+def _children(pid: int) -> list[int]:
+    return [int(p.name) for p in Path("/proc").iterdir()
+            if p.name.isdigit() and (f := _stat(int(p.name))) and int(f[1]) == pid and f[0] != "Z"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table in /proc")
+def test_killing_the_evaluation_leaves_no_worker_running(tmp_path, bluesky_workdir):
+    scen = tmp_path / "scn"
+    scen.mkdir()
+    (scen / "long.scn").write_text("\n".join(flight("L1", 0, [(0, 0), (600, 0)])) + "\n")  # about 5 h simulated
+    proc = subprocess.Popen([sys.executable, "-m", "marl_sa.evaluate", "--policy", "none", "--scenarios", str(scen),
+                             "--out", str(tmp_path / "out"), "--workers", "1", "--bluesky-dir", str(bluesky_workdir),
+                             "--time-limit", "20000"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not any(_cpu_s(w) > 3.0 for w in workers):  # BlueSky is flying
+            workers = _children(proc.pid)
+            time.sleep(0.2)
+        assert any(_cpu_s(w) > 3.0 for w in workers), "no worker got going"
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(map(_running, workers)):
+            time.sleep(0.1)
+        assert not [w for w in workers if _running(w)], "a worker outlived the killed evaluation"
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)

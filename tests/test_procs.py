@@ -1,0 +1,69 @@
+"""Worker processes die with their parent (marl_sa.procs), tested with real processes and SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from .conftest import REPO
+
+PARENT = r"""
+import multiprocessing as mp, os, sys, time
+from marl_sa.procs import die_with_parent
+
+def child(parent_pid, armed):
+    if armed:
+        die_with_parent(parent_pid, poll_s=0.2)
+    time.sleep(600)
+
+if __name__ == "__main__":
+    p = mp.get_context("spawn").Process(target=child, args=(os.getpid(), sys.argv[1] == "armed"))
+    p.start()
+    print(p.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def alive(pid: int) -> bool:
+    """Running, not a zombie (a killed process stays in the table until its new parent reaps it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+def gone_within(pid: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not alive(pid):
+            return True
+        time.sleep(0.05)
+    return not alive(pid)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table in /proc")
+@pytest.mark.parametrize("armed", [True, False], ids=["die_with_parent", "unarmed"])
+def test_a_worker_dies_when_its_parent_is_killed(tmp_path, armed):
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    parent = subprocess.Popen([sys.executable, str(script), "armed" if armed else "plain"], stdout=subprocess.PIPE,
+                              text=True, env=env)
+    child = int(parent.stdout.readline())
+    try:
+        time.sleep(0.5)  # the child is past die_with_parent
+        assert alive(child)
+        parent.kill()
+        parent.wait()
+        # The unarmed child is the control: it outlives its parent, so the test can see the difference.
+        assert gone_within(child, 3.0) is armed
+    finally:
+        if alive(child):
+            os.kill(child, signal.SIGKILL)
