@@ -439,10 +439,18 @@ def read_curves(run_dir: Path) -> dict[str, np.ndarray]:
     path = run_dir / "metrics.csv"
     if not path.is_file():
         raise UsageError(f"{run_dir}: no metrics.csv (not a run folder of python -m marl_sa.train)")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-    missing = {"update", "lambda_return", "entropy"} - set(reader.fieldnames or ())
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            fieldnames, rows = reader.fieldnames, list(reader)
+    except OSError as err:
+        raise UsageError(f"cannot read {path}: {err.strerror}") from err
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise UsageError(f"{path}: not CSV text ({err}); the file is damaged") from err
+    if fieldnames is None:
+        raise UsageError(f"{path} is empty, without even its header: the run stopped before writing it; "
+                         "start the run again, or leave this folder out")
+    missing = {"update", "lambda_return", "entropy"} - set(fieldnames)
     if missing:
         raise UsageError(f"{path}: lacks column(s) {', '.join(sorted(missing))}")
     if not rows:

@@ -186,3 +186,18 @@ def test_curves_input_errors_are_one_line(tmp_path, capsys):
     assert plots.main(["curves", str(good), "--out", str(tmp_path / "afile" / "c.png")]) == plots.EXIT_USAGE
     assert "cannot write" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("content, says", [
+    (b"", "is empty"),  # killed before the header was written
+    (b"update,env_steps,lambda_return,entropy\n", "no update finished yet"),
+    (b"\xff\xfe\x00\x01", "not CSV text"),
+])
+def test_curves_on_an_empty_or_damaged_metrics_csv_say_so_in_one_line(tmp_path, capsys, content, says):
+    run = write_run(tmp_path / "run", "transformer", 1, [], 0)
+    (run / "metrics.csv").write_bytes(content)
+    out = tmp_path / "c.png"
+    assert plots.main(["curves", str(run), "--out", str(out)]) == plots.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and says in err and str(run / "metrics.csv") in err, err
+    assert not out.exists()
