@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import sim
+from marl_sa import geo, sim
 from marl_sa.controller import DECREASE, HOLD, INCREASE, Controller, ControllerConfig, Tick
 from marl_sa.units import EARTH_RADIUS_M, KT_TO_MPS, NM_TO_M
 
@@ -87,6 +87,7 @@ class Advisor:
 
     name = "?"
     issues_advisories = True
+    owns_resolution = False  # it switches BlueSky's conflict resolution on itself (mvp)
     needs_features = True
     commands_on: tuple[str, ...] = ()  # stack commands that switch its BlueSky side on
     commands_off: tuple[str, ...] = ()
@@ -114,6 +115,7 @@ class MvpAdvisor(Advisor):
     needs_features = False
     # The one MVP recipe (sim.SimSettings), less its time step: the scenario or the user owns DT.
     commands_on = tuple(c for c in sim.SimSettings(reso="MVP").commands() if not c.startswith("DT "))
+    owns_resolution = True
     commands_off = ("RESO OFF",)
 
     def actions(self, tick):
@@ -253,6 +255,8 @@ class Host:
         self._log_writer = None
         self._log_path: Path | None = None
         self.warnings: set[str] = set()  # what has been said once (keys), for tests and STATUS
+        self.notices: list[str] = []  # what was said once this episode, in order: the evaluation's warnings
+        self.invalid_states: list[str] = []  # aircraft left out for a state no simulation can have
         self._pending: list[str] = []  # stack commands to issue at the next tick
         self.sample_seed: int | None = None  # MARLSA SAMPLE: None, the most likely advisory
         self.reset()
@@ -265,6 +269,8 @@ class Host:
         self.ticks = 0
         self._centre: tuple[float, float] | None = None
         self.warnings.clear()
+        self.notices = []
+        self.invalid_states = []
         if self._log_file is not None:
             path = self._log_path
             self._close_log()
@@ -276,14 +282,20 @@ class Host:
     def close(self) -> None:
         self._close_log()
 
-    def created(self, callsigns, cas_mps) -> None:
+    def created(self, callsigns, cas_mps, actypes=None) -> None:
         """New aircraft: their desired CAS is the CAS they were created with (a reused callsign starts over)."""
         for cs, cas in zip(callsigns, np.asarray(cas_mps, dtype=float), strict=True):
             self.controller.register(cs, float(cas))
+        for cs, actype in zip(callsigns, actypes or (), strict=False):
+            substitute = sim.performance_substitute(actype)
+            if substitute is not None:
+                self.warn_once(f"actype:{actype}", f"MARLSA: aircraft type {actype} (first {cs}) is unknown to "
+                               f"BlueSky's performance model, which flies it as a {substitute}")
 
     def warn_once(self, key: str, text: str) -> None:
         if key not in self.warnings:
             self.warnings.add(key)
+            self.notices.append(text)
             self.echo(text)
 
     # --- the per-second work --------------------------------------------------------------------------
@@ -307,7 +319,7 @@ class Host:
         if abs(dt_s - POLICY_DT_S) > 1e-6:
             self.warn_once("dt", f"MARLSA: advising every {dt_s:g} s, not every {POLICY_DT_S:g} s: the simulation "
                            "step (DT) does not divide 1 s; the policy was trained at 1 s")
-        snap = sim.snapshot(*self._centre) if self._centre else sim.snapshot()
+        snap = self._valid_only(sim.snapshot(*self._centre) if self._centre else sim.snapshot())
         if self._centre is None and snap.n:
             # One fixed origin per episode, so that logged east/north positions are trajectories.
             self._centre = (snap.centre_lat_deg, snap.centre_lon_deg)
@@ -321,8 +333,9 @@ class Host:
         if tick.removed:
             sim.delete(tick.removed)
         actions = None
-        if advising and tick.callsigns:
+        if tick.callsigns and not self.advisor.owns_resolution:
             self._check_resolution()
+        if advising and tick.callsigns:
             actions = self._valid_actions(self.advisor.actions(tick), len(tick.callsigns))
         if actions is not None:
             targets = self.controller.cas_targets(tick, actions)
@@ -346,8 +359,45 @@ class Host:
     def _check_resolution(self) -> None:
         method = sim.resolution_method()
         if method != "OFF":
-            self.warn_once(f"reso:{method}", f"MARLSA: BlueSky's own conflict resolution (RESO {method}) is on: "
-                           "it overrides MARLSA's advisories while it resolves; RESO OFF leaves them to MARLSA")
+            self.warn_once(f"reso:{method}", f"MARLSA: BlueSky's own conflict resolution (RESO {method}) is on under "
+                           f"policy {self.advisor.name}: it steers the aircraft beside (and over) MARLSA's "
+                           "advisories; RESO OFF leaves them to MARLSA")
+
+    def _valid_only(self, snap: sim.Snapshot) -> sim.Snapshot:
+        """The snapshot less aircraft whose state is not a position on Earth (NaN, infinite, |lat| > 90 deg).
+
+        BlueSky can produce them (its MVP divides by zero for two coincident aircraft; CRE takes any latitude),
+        and one of them would make every distance of the tick NaN. Each is said once per episode."""
+        if snap.n == 0:
+            return snap
+        ok = (np.isfinite(snap.lat_deg) & np.isfinite(snap.lon_deg) & (np.abs(snap.lat_deg) <= 90.0)
+              & np.isfinite(snap.alt_m) & np.isfinite(snap.cas_mps) & np.isfinite(snap.tas_mps)
+              & np.isfinite(snap.vel_mps).all(axis=1))
+        if ok.all():
+            return snap
+        for k in np.flatnonzero(~ok):
+            cs = snap.callsigns[k]
+            text = (f"MARLSA: invalid state: {cs} at {snap.time_s:.0f} s has latitude {snap.lat_deg[k]:g} deg, "
+                    f"longitude {snap.lon_deg[k]:g} deg, altitude {snap.alt_m[k]:g} m, CAS {snap.cas_mps[k]:g} m/s; "
+                    "MARLSA leaves it out from now on")
+            if f"state:{cs}" not in self.warnings:
+                self.invalid_states.append(text)
+            self.warn_once(f"state:{cs}", text)
+        keep = np.flatnonzero(ok)
+        kept = {snap.callsigns[k] for k in keep}
+        lat, lon = snap.lat_deg[keep], snap.lon_deg[keep]
+        centre = (snap.centre_lat_deg, snap.centre_lon_deg) if self._centre else (
+            (float(lat.mean()), float(lon.mean())) if keep.size else (0.0, 0.0))
+        east, north = geo.latlon_to_enu(lat, lon, *centre)
+        return replace(
+            snap, callsigns=tuple(snap.callsigns[k] for k in keep), actypes=tuple(snap.actypes[k] for k in keep),
+            lat_deg=lat, lon_deg=lon, pos_m=np.stack([east, north], axis=1), alt_m=snap.alt_m[keep],
+            vel_mps=snap.vel_mps[keep], heading_deg=snap.heading_deg[keep], cas_mps=snap.cas_mps[keep],
+            tas_mps=snap.tas_mps[keep], vmin_mps=snap.vmin_mps[keep], vmax_mps=snap.vmax_mps[keep],
+            lnav=snap.lnav[keep], active_wp=snap.active_wp[keep], n_wp=snap.n_wp[keep],
+            conf_pairs=tuple(p for p in snap.conf_pairs if p[0] in kept and p[1] in kept),
+            los_pairs=tuple(p for p in snap.los_pairs if p[0] in kept and p[1] in kept),
+            centre_lat_deg=centre[0], centre_lon_deg=centre[1])
 
     def _warn_envelope(self, snap: sim.Snapshot, tick: Tick, actions: np.ndarray) -> None:
         """Say once per aircraft type that it cannot fly below its envelope (fixed-wing stall limits)."""

@@ -128,9 +128,10 @@ class Scenario:
     seed: int | None = None
     index: int | None = None
     commands: tuple[Command, ...] = ()
-    problems: tuple[str, ...] = ()  # lines BlueSky's reader would skip without a word
+    problems: tuple[str, ...] = ()  # lines BlueSky's reader would skip without a word, or refuse
     expected_duration_s: float | None = None
     unreadable: str | None = None  # why the file cannot be read at all
+    notes: tuple[str, ...] = ()  # what the harness changed that BlueSky would not notice (repeated lines)
 
 
 def _tag_safe(text: str) -> str:
@@ -243,9 +244,76 @@ def parse_scn(text: str) -> tuple[list[Command], list[str]]:
     return commands, problems
 
 
+def drop_repeats(commands: Sequence[Command]) -> tuple[list[Command], list[str], list[str]]:
+    """The commands less repeats, the problem they make (a line BlueSky would refuse), and a note on the rest.
+
+    A second ``CRE`` of a callsign at the time stamp of its first (no ``DEL`` between) fails in BlueSky with
+    "already exists", but not before the waypoints that follow pile onto the first aircraft's route, whose
+    cost grows with its length (a file of repeated blocks took minutes, then hung). So both go: such a ``CRE``
+    (a problem, as any refused line) and any later line that repeats an earlier one word for word at the same
+    time stamp (a note: BlueSky would do the same thing twice). Linear in the length of the file."""
+    kept: list[Command] = []
+    created: dict[str, tuple[float, int]] = {}  # callsign -> (time stamp, line) of its live CRE
+    seen: set[tuple[int, float, str]] = set()
+    deletes = 0  # a line after a DEL may mean something again: repeats count between DELs only
+    dup_cre: list[tuple[Command, int]] = []
+    repeats: list[Command] = []
+    for c in commands:
+        text = " ".join(c.text.upper().replace(",", " ").split())
+        words = text.split()
+        if words and words[0] in ("CRE", "CREATE") and len(words) > 1:
+            first = created.get(words[1])
+            if first is not None and first[0] == c.time_s:
+                dup_cre.append((c, first[1]))
+                continue
+            created[words[1]] = (c.time_s, c.line_no)
+        elif words and words[0] in ("DEL", "DELETE"):
+            for cs in words[1:]:
+                created.pop(cs, None)
+            deletes += 1
+        key = (deletes, c.time_s, text)
+        if key in seen:
+            repeats.append(c)
+            continue
+        seen.add(key)
+        kept.append(c)
+    problems, notes = [], []
+    if dup_cre:
+        c, first = dup_cre[0]
+        more = f" ({len(dup_cre) - 1} more such lines)" if len(dup_cre) > 1 else ""
+        problems.append(f"line {c.line_no}: {_clip(c.text, 60)!r} creates {c.text.replace(',', ' ').split()[1]} "
+                        f"again at the time of line {first}: BlueSky refuses it (already exists){more}")
+    if repeats:
+        more = f" ({len(repeats) - 1} more such lines)" if len(repeats) > 1 else ""
+        notes.append(f"line {repeats[0].line_no}: {_clip(repeats[0].text, 60)!r} repeats an earlier line at the same "
+                     f"time stamp and is left out{more}")
+    return kept, problems, notes
+
+
 def _clip(text: str, n: int = 120) -> str:
     text = " / ".join(s.strip() for s in str(text).splitlines() if s.strip())
     return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _resolve_calls(command: Command, folder: Path) -> Command:
+    """``PCALL``/``CALL`` of a neighbour file, made absolute: BlueSky resolves a relative name against its own
+    scenario folder (the harness's workdir), where the caller's neighbours are not. BlueSky forces the
+    ``.scn`` suffix, as here; a name that is no file beside the caller is left for BlueSky to look up."""
+    parts = []
+    for part in command.text.split(";"):
+        words = part.split()
+        if len(words) >= 2 and words[0].upper() in ("PCALL", "CALL"):
+            # PCALL KL204 myproc (a procedure file called for an aircraft) names the file second.
+            for k in (1, 2)[: len(words) - 1]:
+                name = words[k].strip('"')
+                candidate = (folder / name).with_suffix(".scn")
+                if not Path(name).is_absolute() and candidate.is_file():
+                    words[k] = _quote(str(candidate.resolve()))
+                    part = " ".join(words)
+                    break
+        parts.append(part)
+    text = ";".join(parts)
+    return command if text == command.text else Command(command.time_s, command.line_no, text)
 
 
 _NAME_RE = re.compile(r"^(?P<case>[A-Za-z]+)_(?P<seed>\d+)_(?P<index>\d+)$")
@@ -261,6 +329,9 @@ def load_scenario(path: Path) -> Scenario:
     except OSError as e:
         return Scenario(path, name, unreadable=f"cannot read the file ({e.strerror})")
     commands, problems = parse_scn(text)
+    commands, refused, notes = drop_repeats(commands)
+    problems += refused
+    commands = [_resolve_calls(c, path.parent) for c in commands]
     case, seed, index, expected = "", None, None, None
     try:
         meta = airspace.parse_scn_header(text)
@@ -275,7 +346,7 @@ def load_scenario(path: Path) -> Scenario:
         m = _NAME_RE.match(name)
         if m and m["case"] in airspace.CASES:
             case, seed, index = m["case"], int(m["seed"]), int(m["index"])
-    return Scenario(path, name, case, seed, index, tuple(commands), tuple(problems), expected)
+    return Scenario(path, name, case, seed, index, tuple(commands), tuple(problems), expected, notes=tuple(notes))
 
 
 def time_limit_s(scenario: Scenario, override_s: float | None) -> float:
@@ -301,6 +372,7 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
     ``progress(sim_time_s)``, if given, is called every ``job["progress_s"]`` (default PROGRESS_S) of wall time.
     """
     from marl_sa import sim
+    from marl_sa.advisor import current_host
 
     t_wall = time.perf_counter()
     commands = [Command(*c) for c in job["commands"]]
@@ -316,7 +388,8 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
         own.append(f"MARLSA SAMPLE ON {job['sample_seed']}")
     if job.get("track_path"):
         own.append(f"MARLSA LOG {_quote(job['track_path'])}")
-    warnings: list[str] = list(job.get("file_warnings", ()))
+    rejected: list[str] = list(job.get("file_problems", ()))  # lines skipped by the reader or refused by BlueSky
+    warnings: list[str] = rejected + list(job.get("file_warnings", ()))
     result = {"ended": "", "error": None, "policy_error": None, "warnings": warnings, "metrics": None}
 
     def check(messages: list[str]) -> str | None:
@@ -335,6 +408,7 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
                 if job["strict"]:
                     return problem
                 warnings.append(problem)
+                rejected.append(problem)
             elif msg.startswith("MARLSA: advisory cycle failed"):
                 if job["strict"]:
                     return _clip(msg, 300)
@@ -343,6 +417,7 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
 
     simulation.reset(job["bluesky_seed"])
     sim.take_messages()
+    host = current_host()  # the plugin's: what it said once this episode is in host.notices
     sim.stack(*own)
     i, n_cmd = 0, len(commands)
     limit_s = job["time_limit_s"]
@@ -358,6 +433,9 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
         simulation.step()
         error = check(sim.take_messages())
         if error:
+            break
+        if host is not None and host.invalid_states:
+            error = host.invalid_states[0].removeprefix("MARLSA: ")
             break
         now = simulation.time_s()
         if progress is not None and time.perf_counter() >= next_progress:
@@ -384,13 +462,20 @@ def run_episode(simulation, job: dict, progress=None) -> dict:
     if metrics_path.exists():
         with open(metrics_path, newline="") as f:
             result["metrics"] = next(csv.DictReader(f), None)
+    if host is not None:  # the plugin's notices (resolution on, unknown types, ...) belong to the row
+        warnings += [_clip(t.removeprefix("MARLSA: "), 300) for t in host.notices
+                     if not t.startswith(("MARLSA: advisory cycle failed", "MARLSA: invalid state"))]
     if error is None and result["metrics"] is None:
         error = "MARLSA METRICS wrote no metrics file"
     if error is None and int(float(result["metrics"]["aircraft"])) == 0:
-        used = list(dict.fromkeys(c.text.split()[0].upper() for c in commands if c.text.split()))
-        error = (f"the file created no aircraft (its commands: {', '.join(used[:8])}"
-                 + (", ..." if len(used) > 8 else "") + "; BlueSky drops a command it does not know, such as "
-                 "one of a plugin that is not loaded: see --plugins)")
+        if rejected:
+            error = (f"the file created no aircraft; {len(rejected)} of its lines were skipped or rejected (see "
+                     f"warnings), first {rejected[0]}")
+        else:
+            used = list(dict.fromkeys(c.text.split()[0].upper() for c in commands if c.text.split()))
+            error = (f"the file created no aircraft (its commands: {', '.join(used[:8])}"
+                     + (", ..." if len(used) > 8 else "") + "; BlueSky drops a command it does not know, such as "
+                     "one of a plugin that is not loaded: see --plugins)")
     result["error"] = error
     result["wall_s"] = time.perf_counter() - t_wall
     return result
@@ -693,17 +778,44 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt  # SIGTERM stops a run as Ctrl-C does: rows so far kept, summary written
 
 
+def _switches_resolution_on(text: str) -> bool:
+    """``RESO <method>`` other than OFF: the stack command that makes BlueSky resolve conflicts itself."""
+    words = text.replace(",", " ").split()
+    return len(words) >= 2 and words[0].upper() == "RESO" and words[1].upper() not in ("OFF", "NONE")
+
+
+def _own_resolution(policy: Policy, scenario: Scenario, file_reso: str) -> tuple[list[Command], list[str]]:
+    """The file's commands as this policy's episode replays them, and what the row should say about it.
+
+    A file that switches BlueSky's own resolution on (BlueSky's example files mostly do: ``RESO MVP``) would
+    make ``none`` no longer none and let MVP steer beside the policy. Unless ``file_reso`` is "on", a ``RESO
+    OFF`` follows each such command for every policy but mvp, whose resolution it is."""
+    commands, said = list(scenario.commands), []
+    if file_reso == "on" or policy.spec.lower() == "mvp":
+        return commands, said
+    out = []
+    for c in commands:
+        out.append(c)
+        if any(_switches_resolution_on(part) for part in c.text.split(";")):
+            out.append(Command(c.time_s, c.line_no, "RESO OFF"))
+            said.append(f"line {c.line_no} {_clip(c.text, 60)!r}: the file's own conflict resolution is switched "
+                        f"off under policy {policy.tag} (--file-reso on keeps it)")
+    return out, said
+
+
 def _scenario_job(policy: Policy, scenario: Scenario, args, tracks: bool, out: Path) -> dict:
     limit = time_limit_s(scenario, args.time_limit)
     rule = args.early_termination
     network = policy.spec.lower() not in BASELINES
+    commands, reso_said = _own_resolution(policy, scenario, getattr(args, "file_reso", "off"))
     return dict(
         stop_in_los=rule == "on" or (rule == "auto" and scenario.case in airspace.EARLY_TERMINATION_CASES),
         # Each episode's own draw, the same for every policy and rerun: seeded by the file's name.
         sample_seed=zlib.crc32(b"sample:" + scenario.name.encode()) if args.sample and network else None,
         actions=("sampled" if args.sample else "greedy") if network else "",
         policy_spec=policy.spec,
-        commands=[(c.time_s, c.line_no, c.text) for c in scenario.commands],
+        commands=[(c.time_s, c.line_no, c.text) for c in commands],
+        file_warnings=[*scenario.notes, *reso_said],
         time_limit_s=limit,
         progress_s=PROGRESS_S,
         strict=not args.lenient,
@@ -777,8 +889,7 @@ def evaluate(args) -> int:
                 hint = "" if s.unreadable or not s.problems else " (mend the line, or run it without: --lenient)"
                 print(f"[{run.done}/{run.total}] {p.tag} {s.name}: failed: {reason}{hint}", flush=True)
                 continue
-            if s.problems:
-                job["file_warnings"] = list(s.problems)
+            job["file_problems"] = list(s.problems)
             jobs.append((p, s, job))
         n_workers = args.workers or os.cpu_count() or 1
         interrupted = False
@@ -989,6 +1100,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--early-termination", choices=("auto", "on", "off"), default="auto",
                    help="case (c)'s rule: remove an aircraft in loss of separation that is at most 5 kt from a stop "
                         "(removed_stopped_in_los); auto: on for the files of case c, off for the rest")
+    p.add_argument("--file-reso", choices=("off", "on"), default="off",
+                   help="a file's own BlueSky conflict resolution (RESO MVP, ...): off (default) switches it off for "
+                        "every policy but mvp, so that none is none and a network policy advises alone; on keeps "
+                        "it as the file says. The warnings column says which, per row")
     p.add_argument("--lenient", action="store_true", help="run files with lines BlueSky rejects (listed in the "
                    "warnings column) instead of failing them")
     p.add_argument("--retry-failed", action="store_true", help="rerun the episodes that failed before")

@@ -358,6 +358,19 @@ def resolution_method() -> str:
     return "OFF" if name == "ConflictResolution" else name.upper()
 
 
+def performance_substitute(actype: str) -> str | None:
+    """The type BlueSky's OpenAP performance model flies instead of ``actype`` when it does not know it, else None.
+
+    BlueSky 1.1.1 (traffic/performance/openap/perfoap.py ``create``) replaces an unknown type by a B744 without a
+    word. Other performance models are not checked (None)."""
+    coeff = getattr(_require().traf.perf, "coeff", None)
+    rotor, fixwing = getattr(coeff, "actypes_rotor", None), getattr(coeff, "actypes_fixwing", None)
+    if rotor is None or fixwing is None:
+        return None
+    name = str(actype).upper()
+    return None if name in rotor or name.lower() in fixwing else "B744"
+
+
 def delete(callsigns: Iterable[str]) -> None:
     """Remove aircraft now (not at the next step), so that a snapshot taken after sees them gone."""
     bs = _require()

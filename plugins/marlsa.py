@@ -48,7 +48,7 @@ class Marlsa(core.Entity):
         super().create(n)
         self.last_action[-n:] = NO_ACTION
         # Called inside CRE, before the first step flies them: the CAS they were created with.
-        self.host.created(traf.id[-n:], traf.cas[-n:])
+        self.host.created(traf.id[-n:], traf.cas[-n:], traf.type[-n:])
 
     def reset(self):
         super().reset()

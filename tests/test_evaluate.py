@@ -75,6 +75,16 @@ SCENARIOS = {
     "bad_stamp": ["00:00:00.00>CRE X1 EC35 0.0 0.0 90 1500 110", "this line has no time stamp at all"],
     "bad_command": ["00:00:00.00>CRE X2 EC35 north south 90 1500 110"],
     "no_aircraft": ["00:00:00.00>ECHO nothing to fly here"],
+    # Two aircraft created on one spot: BlueSky's MVP divides by their distance and makes their positions NaN.
+    "coincident": ["00:00:00.00>CRE C1 EC35 0.0 0.0 90 1500 110", "00:00:00.00>CRE C2 EC35 0.0 0.0 0 1500 110"],
+    "lat95": ["00:00:00.00>CRE P1 EC35 95.0 0.0 90 1500 110"],  # BlueSky takes any latitude
+    # BlueSky flies a type its performance model does not know as a B744, without a word.
+    "unknown_type": [line.replace(" EC35 ", " XYZ99 ") for line in flight("U1", 0, [(0, 0), (3, 0)])],
+    # PCALL of a neighbour file: BlueSky would look for it in the harness's workdir.
+    "caller": ["00:00:00.00>PCALL callee"],
+    "callee": flight("K1", 0, [(0, 0), (3, 0)]),
+    # The same block twice: the second CRE is refused, its ADDWPT would pile onto the first aircraft's route.
+    "twice": flight("D1", 0, [(0, 0), (3, 0)]) * 2,
 }
 
 
@@ -193,11 +203,75 @@ def test_broken_files_are_failed_rows_with_reasons(batch):
         assert bad.startswith("failed: line 2 'CRE X2 EC35 north south 90 1500 110'"), bad
         assert row(batch, policy, "no_aircraft")["status"].startswith("failed: the file created no aircraft "
                                                                       "(its commands: ECHO;")
-        for name in ("bad_stamp", "bad_command", "no_aircraft"):
+        for name in ("bad_stamp", "bad_command", "no_aircraft", "lat95", "twice"):
             assert row(batch, policy, name)["nmacs"] == ""
         # Said on the console too, with what to do, not only in episodes.csv.
         assert f"{policy} bad_stamp: failed: line 3: no time stamp" in batch["console"]
     assert "--lenient" in batch["console"] and "--retry-failed" in batch["console"]
+
+
+def test_a_state_no_simulation_can_have_fails_the_row_and_names_the_aircraft(batch):
+    for policy in ("none", "mvp"):
+        status = row(batch, policy, "lat95")["status"]
+        assert status.startswith("failed: invalid state: P1 at 1 s has latitude 95 deg"), status
+    # Under none the two meet as an NMAC and are removed; under mvp BlueSky's resolution makes them NaN.
+    assert row(batch, "none", "coincident")["status"] == "ok" and row(batch, "none", "coincident")["nmacs"] == "1"
+    status = row(batch, "mvp", "coincident")["status"]
+    assert status.startswith("failed: invalid state: C1 at 1 s has latitude nan deg"), status
+
+
+def test_an_unknown_aircraft_type_is_flown_with_a_warning(batch):
+    for policy in ("none", "mvp"):
+        r = row(batch, policy, "unknown_type")
+        assert r["status"] == "ok"
+        assert "aircraft type XYZ99 (first U1) is unknown to BlueSky's performance model, which flies it as a B744" \
+            in r["warnings"], r["warnings"]
+        assert "XYZ99" not in row(batch, policy, "callee")["warnings"]
+
+
+def test_pcall_finds_the_callers_neighbour_file(batch):
+    for policy in ("none", "mvp"):
+        r = row(batch, policy, "caller")
+        assert r["status"] == "ok" and r["aircraft"] == "1", r
+
+
+def test_a_callsign_created_twice_fails_at_the_line_of_the_second(batch):
+    for policy in ("none", "mvp"):
+        status = row(batch, policy, "twice")["status"]
+        assert status.startswith("failed: line 6: 'CRE D1 EC35 "), status  # line 1 is the comment
+        assert "creates D1 again at the time of line 2: BlueSky refuses it (already exists)" in status
+
+
+def test_repeats_are_dropped_in_one_pass():
+    block = flight("D1", 0, [(0, 0), (3, 0)])
+    commands, problems = E.parse_scn("\n".join(block * 20000))  # 80,000 lines
+    assert not problems
+    kept, refused, notes = E.drop_repeats(commands)
+    assert [c.text for c in kept] == [c.text for c in commands[:4]]
+    assert refused == [f"line 5: {E._clip(block[0][12:], 60)!r} creates D1 again at the time of line 1: BlueSky "
+                       "refuses it (already exists) (19998 more such lines)"]
+    assert notes[0].startswith("line 6: 'ADDWPT D1 ") and notes[0].endswith("(59996 more such lines)")
+    # A callsign created again after a DEL, or later, is a new aircraft: BlueSky takes it.
+    again = E.parse_scn("\n".join([block[0], "00:00:00.00>DEL D1", block[0], block[0].replace("00:00:00.00>",
+                                                                                             "00:00:09.00>")]))[0]
+    kept, refused, _ = E.drop_repeats(again)
+    assert len(kept) == 4 and not refused
+
+
+def test_a_files_own_resolution_is_switched_off_except_under_mvp(tmp_path):
+    own = tmp_path / "own.scn"
+    own.write_text("00:00:00.00>ASAS ON;RESO MVP\n00:00:00.00>CRE A EC35 0 0 90 1500 100\n")
+    s = E.load_scenario(own)
+    for policy, kept in (("none", False), ("mvp", True)):
+        job = E._scenario_job(E.Policy(policy, policy), s, cli_args(policy=[policy], scenarios=[str(own)]), False,
+                              tmp_path)
+        texts = [t for _, _, t in job["commands"]]
+        assert texts == (["ASAS ON;RESO MVP", "CRE A EC35 0 0 90 1500 100"] if kept else
+                         ["ASAS ON;RESO MVP", "RESO OFF", "CRE A EC35 0 0 90 1500 100"])
+        assert bool(job["file_warnings"]) is not kept
+    on = E._scenario_job(E.Policy("none", "none"), s, cli_args(policy=["none"], scenarios=[str(own)],
+                                                               file_reso="on"), False, tmp_path)
+    assert [t for _, _, t in on["commands"]] == ["ASAS ON;RESO MVP", "CRE A EC35 0 0 90 1500 100"]
 
 
 def test_tracks_are_written_per_policy(batch):
@@ -252,8 +326,8 @@ def test_summary_of_the_batch_agrees_with_episodes(batch):
     rows = E.read_rows(batch["out"] / "episodes.csv")
     check_summary_csv(batch["out"], rows)
     md = (batch["out"] / "summary.md").read_text()
-    assert "| Other | ≤5 | 4 |" in md  # four ok files per policy, all of density 2
-    assert "6 failed episode(s)" in md
+    assert "| Other | ≤5 | 8/7 |" in md  # ok files of none / of mvp (coincident fails under mvp), density <= 2
+    assert "11 failed episode(s)" in md
 
 
 def test_summary_bins_and_means_agree_on_every_bin(tmp_path):
@@ -610,3 +684,24 @@ def test_killing_the_evaluation_leaves_no_worker_running(tmp_path, bluesky_workd
         for w in workers:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(w, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_none_is_none_on_a_file_that_switches_mvp_on(tmp_path, bluesky_workdir):
+    scen = tmp_path / "scn"
+    write_scenarios(scen, ["merge", "headon"])
+    for name in ("headon", "headon_again"):
+        (scen / f"{name}.scn").unlink()
+    (scen / "merge_reso.scn").write_text("00:00:00.00>ASAS ON;RESO MVP\n" + "\n".join(SCENARIOS["merge"]) + "\n")
+    rows = {}
+    for file_reso in ("off", "on"):
+        out = tmp_path / file_reso
+        E.evaluate(cli_args(policy=["none"], scenarios=[str(scen)], out=out, workers=1, bluesky_dir=bluesky_workdir,
+                            file_reso=file_reso))
+        rows[file_reso] = {r["scenario"]: r for r in E.read_rows(out / "episodes.csv")}
+    off, on = rows["off"]["merge_reso"], rows["on"]["merge_reso"]
+    assert "line 1 'ASAS ON;RESO MVP': the file's own conflict resolution is switched off under policy none" \
+        in off["warnings"]
+    assert off["los_time_s"] == rows["off"]["merge"]["los_time_s"]  # none flies as if the file had no RESO
+    assert "BlueSky's own conflict resolution (RESO MVP) is on under policy none" in on["warnings"]
+    assert float(on["los_time_s"]) < float(off["los_time_s"])  # kept, MVP acts
