@@ -60,10 +60,13 @@ import numpy as np
 
 from marl_sa import airspace
 from marl_sa.procs import die_with_parent
+from marl_sa.scenarios import MAX_EPISODES, write_set
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 DEFAULT_TIME_LIMIT_S = 4.0 * 3600.0  # files whose expected duration is unknown
+MAX_TIME_LIMIT_S = 7 * 24 * 3600.0  # a week of simulated time: beyond any scenario, within any clock's range
+WORKERS_PER_CORE_MAX = 4  # each worker is a BlueSky of a few hundred MB at full speed on a core
 ETA_BUFFER_S = 20.0 * 60.0  # the plugin removes an aircraft this long after its expected arrival
 TIME_LIMIT_MARGIN_S = 5.0 * 60.0
 TRACKS_AUTO_MAX = 50  # tracks are on by default for batches of up to this many episodes
@@ -832,19 +835,21 @@ def evaluate(args) -> int:
     policies = resolve_policies(args.policy)
     patterns = list(args.scenarios or [])
     # Checked before --cases writes its scenario files: a refused run leaves nothing behind.
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers must be at least 1, got {args.workers}")
-    if args.time_limit is not None and not args.time_limit > 0:
-        raise UsageError(f"--time-limit must be positive seconds, got {args.time_limit}")
+    max_workers = WORKERS_PER_CORE_MAX * (os.cpu_count() or 1)
+    if args.workers is not None and not 1 <= args.workers <= max_workers:
+        raise UsageError(f"--workers must be 1 to {max_workers} ({WORKERS_PER_CORE_MAX} per core), got {args.workers}")
+    if args.time_limit is not None and not 0 < args.time_limit <= MAX_TIME_LIMIT_S:
+        raise UsageError(f"--time-limit must be positive seconds, at most {MAX_TIME_LIMIT_S:.0f} (a week), "
+                         f"got {args.time_limit:g}")
     if args.cases:
-        from marl_sa.scenarios import write_set
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()]
         bad = [c for c in cases if c not in airspace.CASES]
         if bad or not cases:
             raise UsageError(f"--cases {args.cases}: expected a comma-separated list of {', '.join(airspace.CASES)}")
-        if args.episodes < 1 or args.seed < 0:
-            raise UsageError("--episodes must be at least 1 and --seed non-negative")
+        if not 1 <= args.episodes <= MAX_EPISODES or args.seed < 0:
+            raise UsageError(f"--episodes must be 1 to {MAX_EPISODES} per case and --seed non-negative, got "
+                             f"{args.episodes} and {args.seed}")
         (out / "scenarios").mkdir(parents=True, exist_ok=True)
         for case in cases:
             paths = write_set(case, args.episodes, args.seed, out / "scenarios")
@@ -1083,15 +1088,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario folders (their *.scn), files or glob patterns")
     p.add_argument("--cases", metavar="a,b,c", help="generate the paper's evaluation sets of these cases "
                    "(training, a, b, c) into OUT/scenarios and evaluate them")
-    p.add_argument("--episodes", type=int, default=1000, metavar="K", help="episodes per case for --cases "
-                   "(default 1000, the paper's)")
+    p.add_argument("--episodes", type=int, default=1000, metavar="K", help="episodes per case for --cases, "
+                   f"1 to {MAX_EPISODES} (default 1000, the paper's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the --cases sets (default 0)")
     p.add_argument("--out", default="runs/evaluate", metavar="DIR", help="output folder (default runs/evaluate); "
                    "rerunning with the same folder skips the episodes already in its episodes.csv")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="worker processes, one BlueSky each (default: the machine's cores)")
-    p.add_argument("--time-limit", type=float, default=None, metavar="S", help="simulated seconds per episode "
-                   "(default: expected duration + 25 min for marl_sa files, else 4 h)")
+                   help=f"worker processes, one BlueSky each, at most {WORKERS_PER_CORE_MAX} per core (default: the "
+                        "machine's cores)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S", help="simulated seconds per episode, at "
+                   "most a week (default: expected duration + 25 min for marl_sa files, else 4 h)")
     p.add_argument("--tracks", action=argparse.BooleanOptionalAction, default=None,
                    help=f"write OUT/tracks/<policy>/<scenario>.csv (default: on for up to {TRACKS_AUTO_MAX} episodes)")
     p.add_argument("--sample", action="store_true", help="network policies draw each advisory from their action "

@@ -705,3 +705,13 @@ def test_none_is_none_on_a_file_that_switches_mvp_on(tmp_path, bluesky_workdir):
     assert off["los_time_s"] == rows["off"]["merge"]["los_time_s"]  # none flies as if the file had no RESO
     assert "BlueSky's own conflict resolution (RESO MVP) is on under policy none" in on["warnings"]
     assert float(on["los_time_s"]) < float(off["los_time_s"])  # kept, MVP acts
+
+
+@pytest.mark.parametrize("flags", [["--time-limit", "inf"], ["--time-limit", "1e308"], ["--time-limit", "1e9"],
+                                   ["--time-limit", "nan"], ["--workers", "100000"], ["--episodes", "1000000000"]])
+def test_unbounded_flags_are_one_line_and_write_nothing(tmp_path, capsys, flags):
+    out = tmp_path / "out"
+    code = E.main(["--policy", "none", "--cases", "a", "--out", str(out), *flags])
+    err = capsys.readouterr().err
+    assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1 and flags[0] in err, err
+    assert not out.exists()
