@@ -86,8 +86,11 @@ CDR_COMMANDS = frozenset({"ASAS", "CDMETHOD", "RESO", "RESOOFF", "NORESO", "RMET
                           "HRFAC", "HRESOFAC", "RFACV", "RESOFACV", "RSZONER", "RESOZONER", "RSZONEDH",
                           "RESOZONEDH", "PRIORULES"})
 
-METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence", "sim_time_s", "hover_share",
-                  "removed_destination", "removed_eta", "removed_nmac", "removed_stopped_in_los")
+# speed_adherence counts |cas - desired| <= 10 kt (inclusive, with metrics.ADHERENCE_MARGIN_MPS so that float noise
+# cannot decide it); speed_adherence_strict counts < 10 kt: the paper's "within 10 kt" allows both.
+METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence", "speed_adherence_strict",
+                  "sim_time_s", "hover_share", "removed_destination", "removed_eta", "removed_nmac",
+                  "removed_stopped_in_los")
 COLUMNS = ("policy", "scenario", "case", "seed", "index", *METRIC_COLUMNS, "actions", "stop_in_los", "wall_s",
            "status", "ended", "time_limit_s", "warnings", "policy_spec", "path")
 

@@ -715,3 +715,35 @@ def test_unbounded_flags_are_one_line_and_write_nothing(tmp_path, capsys, flags)
     err = capsys.readouterr().err
     assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1 and flags[0] in err, err
     assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table in /proc")
+def test_kill_anywhere_then_resume_gives_every_row_once_and_no_orphans(tmp_path, bluesky_workdir):
+    scen = write_scenarios(tmp_path / "scn", ["headon", "crossing", "merge"])
+    for k in range(6):
+        shutil.copy(scen / "crossing.scn", scen / f"crossing_{k}.scn")
+    cmd = [sys.executable, "-m", "marl_sa.evaluate", "--policy", "none", "mvp", "--scenarios", str(scen), "--out",
+           str(tmp_path / "out"), "--workers", "2", "--bluesky-dir", str(bluesky_workdir), "--no-tracks"]
+    rng = np.random.default_rng(7)
+    kills, orphans = 0, []
+    for _ in range(5):
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(float(rng.uniform(2.0, 12.0)))  # anywhere from the workers' start to the last rows
+        workers = _children(proc.pid)
+        if proc.poll() is None:
+            proc.kill()
+            kills += 1
+        proc.wait()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(map(_running, workers)):
+            time.sleep(0.1)
+        orphans += [w for w in workers if _running(w)]
+    final = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert final.returncode == E.EXIT_OK, final.stderr
+    rows = E.read_rows(tmp_path / "out" / "episodes.csv")
+    keys = [(r["policy"], r["scenario"]) for r in rows]
+    n_files = len(list(scen.glob("*.scn")))
+    assert len(keys) == len(set(keys)) == 2 * n_files and all(r["status"] == "ok" for r in rows)
+    assert not orphans, f"{len(orphans)} workers outlived their killed evaluation"
+    print(f"\n{kills} kills, every one of the {len(keys)} rows once, no orphans")
