@@ -404,6 +404,21 @@ def expected_duration_s(plan: EpisodePlan) -> float:
     return plan.flights[-1].spawn_time_s + longest_m / slowest_mps
 
 
+def nominal_density(plan: EpisodePlan) -> int:
+    """Most flights in the sector at once if each flew its whole route at its desired CAS from its spawn time.
+
+    A property of the scenario alone, the same for every policy: the evaluation bins episodes by it, so that a
+    bin holds the same episodes in every policy's column. A flight that arrives as another spawns is counted
+    out first."""
+    events = sorted([(f.spawn_time_s, 1) for f in plan.flights]
+                    + [(f.spawn_time_s + f.route_length_m / f.desired_cas_mps, -1) for f in plan.flights])
+    most = now = 0
+    for _, step in events:
+        now += step
+        most = max(most, now)
+    return most
+
+
 def _timestamp(t_s: float) -> str:
     cs = int(_to_cs(t_s))
     s, cs = divmod(cs, _CS_PER_S)

@@ -57,6 +57,7 @@ from multiprocessing.connection import wait as wait_for
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from marl_sa import airspace
 from marl_sa.procs import die_with_parent
@@ -91,8 +92,8 @@ CDR_COMMANDS = frozenset({"ASAS", "CDMETHOD", "RESO", "RESOOFF", "NORESO", "RMET
 METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence", "speed_adherence_strict",
                   "sim_time_s", "hover_share", "removed_destination", "removed_eta", "removed_nmac",
                   "removed_stopped_in_los")
-COLUMNS = ("policy", "scenario", "case", "seed", "index", *METRIC_COLUMNS, "actions", "stop_in_los", "wall_s",
-           "status", "ended", "time_limit_s", "warnings", "policy_spec", "path")
+COLUMNS = ("policy", "weights_seed", "scenario", "case", "seed", "index", "nominal_density", *METRIC_COLUMNS,
+           "actions", "stop_in_los", "wall_s", "status", "ended", "time_limit_s", "warnings", "policy_spec", "path")
 
 # The summary's metrics, in the paper's column order, with the labels of tab:model-safety.
 SUMMARY_METRICS = (("nmacs", "NMACs"), ("speed_adherence", "Speed Adher."), ("los_time_s", "LoS Time (s)"))
@@ -111,10 +112,16 @@ class UsageError(Exception):
 
 @dataclass(frozen=True)
 class Policy:
-    """A policy column: ``tag`` names it in the outputs, ``spec`` is what ``MARLSA POLICY`` is given."""
+    """A policy column: ``tag`` names it in the outputs, ``spec`` is what ``MARLSA POLICY`` is given, ``seed``
+    which of the column's weight seeds it is ("" for a column of one)."""
 
     tag: str
     spec: str
+    seed: str = ""
+
+    @property
+    def label(self) -> str:
+        return f"{self.tag}-s{self.seed}" if self.seed else self.tag
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,7 @@ class Scenario:
     problems: tuple[str, ...] = ()  # lines BlueSky's reader would skip without a word, or refuse
     expected_duration_s: float | None = None
     unreadable: str | None = None  # why the file cannot be read at all
+    nominal_density: int | None = None  # airspace.nominal_density of its plan, when it is a marl_sa file
     notes: tuple[str, ...] = ()  # what the harness changed that BlueSky would not notice (repeated lines)
 
 
@@ -159,9 +167,13 @@ def resolve_checkpoint(spec: str) -> Path:
                      "python -m marl_sa.train, its run folder, or one of the baselines none, mvp)")
 
 
-def resolve_policies(specs: Sequence[str]) -> list[Policy]:
-    """``none``, ``mvp``, a checkpoint, or ``TAG=checkpoint``; tags are unique and safe as folder names."""
+def resolve_policies(specs: Sequence[str], seeds: Sequence[str] = ()) -> list[Policy]:
+    """``none``, ``mvp``, a checkpoint, or ``TAG=checkpoint``; tags are unique and safe as folder names.
+
+    A checkpoint path with ``{seed}`` in it is one column of several weight seeds, one per entry of ``seeds``
+    (``checkpoints/transformer-1-s{seed}`` with seeds 0, 1, 2); its tag leaves the seed out."""
     out: list[Policy] = []
+    templated = False
     for raw in specs:
         tag, sep, spec = raw.partition("=")
         if not sep or not tag or Path(raw).exists():
@@ -169,13 +181,26 @@ def resolve_policies(specs: Sequence[str]) -> list[Policy]:
         if spec.lower() in BASELINES:
             out.append(Policy(_tag_safe(tag) if tag else spec.lower(), spec.lower()))
             continue
+        if "{seed}" in spec:
+            templated = True
+            if not seeds:
+                raise UsageError(f"--policy {raw}: {{seed}} in a path needs --seeds (for example --seeds 0,1,2)")
+            for seed in seeds:
+                path = resolve_checkpoint(spec.replace("{seed}", seed))
+                name = Path(spec).name if Path(spec).suffix not in (".safetensors", ".json") else \
+                    Path(spec).parent.name
+                default = re.sub(r"[-_.]*s?\{seed\}", "", name).strip("-_.") or "policy"
+                out.append(Policy(_tag_safe(tag or default), str(path), seed))
+            continue
         path = resolve_checkpoint(spec)
         if not tag:
             # runs/transformer-1-s0/policy.safetensors -> transformer-1-s0
             tag = path.parent.name if path.stem in ("policy", "checkpoint_last") else path.stem
         out.append(Policy(_tag_safe(tag), str(path)))
-    tags = [p.tag for p in out]
-    dup = sorted({t for t in tags if tags.count(t) > 1})
+    if seeds and not templated:
+        raise UsageError("--seeds: no --policy path holds {seed} (for example checkpoints/transformer-1-s{seed})")
+    labels = [p.label for p in out]
+    dup = sorted({t for t in labels if labels.count(t) > 1})
     if dup:
         raise UsageError(f"--policy: two policies would both be called {dup[0]!r}; name them with TAG=PATH")
     return out
@@ -338,21 +363,23 @@ def load_scenario(path: Path) -> Scenario:
     commands, refused, notes = drop_repeats(commands)
     problems += refused
     commands = [_resolve_calls(c, path.parent) for c in commands]
-    case, seed, index, expected = "", None, None, None
+    case, seed, index, expected, nominal = "", None, None, None, None
     try:
         meta = airspace.parse_scn_header(text)
         case, seed, index = str(meta["case"]), int(meta["seed"]), int(meta["index"])
         if isinstance(meta.get("expected_duration_s"), float):
             expected = meta["expected_duration_s"]
-        elif meta.get("generator_version") == airspace.GENERATOR_VERSION and case in airspace.CASES:
+        if meta.get("generator_version") == airspace.GENERATOR_VERSION and case in airspace.CASES:
             plan = airspace.plan_episode(case, seed, index)
             if airspace.to_scn(plan) == text:  # the very file the generator writes: its plan is known
-                expected = airspace.expected_duration_s(plan)
+                expected = airspace.expected_duration_s(plan) if expected is None else expected
+                nominal = airspace.nominal_density(plan)
     except (ValueError, KeyError):
         m = _NAME_RE.match(name)
         if m and m["case"] in airspace.CASES:
             case, seed, index = m["case"], int(m["seed"]), int(m["index"])
-    return Scenario(path, name, case, seed, index, tuple(commands), tuple(problems), expected, notes=tuple(notes))
+    return Scenario(path, name, case, seed, index, tuple(commands), tuple(problems), expected, notes=tuple(notes),
+                    nominal_density=nominal)
 
 
 def time_limit_s(scenario: Scenario, override_s: float | None) -> float:
@@ -619,8 +646,9 @@ def _fmt(value) -> str:
 
 def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str) -> dict:
     row = {c: "" for c in COLUMNS}
-    row.update(policy=policy.tag, scenario=scenario.name, case=scenario.case, seed=_fmt(scenario.seed),
-               index=_fmt(scenario.index), status=status, time_limit_s=_fmt(float(job["time_limit_s"])),
+    row.update(policy=policy.tag, weights_seed=policy.seed, scenario=scenario.name, case=scenario.case,
+               seed=_fmt(scenario.seed), index=_fmt(scenario.index), nominal_density=_fmt(scenario.nominal_density),
+               status=status, time_limit_s=_fmt(float(job["time_limit_s"])),
                policy_spec=policy.spec, path=str(scenario.path), actions=job["actions"],
                stop_in_los="on" if job["stop_in_los"] else "off")
     if result is not None:
@@ -711,13 +739,14 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
         rows_file.flush()
         run.done += 1
         run.failed += status != "ok"
-        metrics = (f"nmacs {row['nmacs']}, LoS {row['los_time_s']} s, adherence {row['speed_adherence']}, "
-                   f"density {row['density']}" if status == "ok" else status)
-        echo(f"[{run.done}/{run.total}] {policy.tag} {scenario.name}: {metrics} ({row['wall_s'] or '-'} s)")
+        metrics = (f"nmacs {_float(row['nmacs']):.0f}, LoS {_float(row['los_time_s']):.0f} s, adherence "
+                   f"{_float(row['speed_adherence']):.3f}, density {_float(row['density']):.0f}"
+                   if status == "ok" else status)
+        echo(f"[{run.done}/{run.total}] {policy.label} {scenario.name}: {metrics} ({row['wall_s'] or '-'} s)")
 
     try:
         while workers:
-            pending = [j for j in pending if j[0].tag not in run.broken_policies]
+            pending = [j for j in pending if j[0].label not in run.broken_policies]
             for w in list(workers.values()):
                 if not w.ready or w.job is not None or not pending:
                     continue
@@ -757,7 +786,7 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
                     policy, scenario, job = w.job
                     w.job = None
                     if payload.get("policy_error"):  # not the file's fault: no row, the policy is dropped
-                        run.broken_policies[policy.tag] = payload["policy_error"]
+                        run.broken_policies[policy.label] = payload["policy_error"]
                         continue
                     record(policy, scenario, job, payload,
                            "ok" if not payload.get("error") else f"failed: {payload['error']}")
@@ -773,7 +802,7 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
                 del workers[w.k]
                 if init_failures >= 2:
                     raise RuntimeError(f"{payload}; see {logs}")
-                if any(j[0].tag not in run.broken_policies for j in pending):
+                if any(j[0].label not in run.broken_policies for j in pending):
                     workers[next_k] = _spawn(ctx, next_k, workdir, logs, plugins)
                     next_k += 1
     finally:
@@ -828,14 +857,17 @@ def _scenario_job(policy: Policy, scenario: Scenario, args, tracks: bool, out: P
         bluesky_seed=zlib.crc32(scenario.name.encode()),
         fresh=any(part.split()[0].upper() in CDR_COMMANDS for c in scenario.commands
                   for part in c.text.split(";") if part.split()),
-        track_path=str((out / "tracks" / policy.tag / f"{scenario.name}.csv").resolve()) if tracks else None,
+        track_path=str((out / "tracks" / policy.label / f"{scenario.name}.csv").resolve()) if tracks else None,
     )
 
 
 def evaluate(args) -> int:
     """The evaluation command (parsed ``args``); returns the exit code."""
     out = Path(args.out)
-    policies = resolve_policies(args.policy)
+    seeds = [x.strip() for x in (args.seeds or "").split(",") if x.strip()]
+    if any(not re.fullmatch(r"[A-Za-z0-9_.-]+", x) for x in seeds) or len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds {args.seeds}: expected distinct names or numbers, comma-separated (0,1,2)")
+    policies = resolve_policies(args.policy, seeds)
     patterns = list(args.scenarios or [])
     # Checked before --cases writes its scenario files: a refused run leaves nothing behind.
     max_workers = WORKERS_PER_CORE_MAX * (os.cpu_count() or 1)
@@ -863,26 +895,35 @@ def evaluate(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / "episodes.csv"
     done_rows, rows_file = _open_rows(rows_path, args.retry_failed)
+    progress = None
     try:
-        known = {r["policy"]: r["policy_spec"] for r in done_rows}
-        choice = {r["policy"]: r["actions"] for r in done_rows if r["actions"]}
+        known = {(r["policy"], r["weights_seed"]): r["policy_spec"] for r in done_rows}
+        choice = {(r["policy"], r["weights_seed"]): r["actions"] for r in done_rows if r["actions"]}
         for p in policies:
-            if p.tag in known and known[p.tag] != p.spec:
-                raise UsageError(f"{rows_path} already has policy {p.tag!r} from {known[p.tag]}; name this one "
+            key = (p.tag, p.seed)
+            if key in known and known[key] != p.spec:
+                raise UsageError(f"{rows_path} already has policy {p.label!r} from {known[key]}; name this one "
                                  f"differently with --policy OTHER={p.spec}")
             now = "sampled" if args.sample else "greedy"
-            if choice.get(p.tag, now) != now:
-                raise UsageError(f"{rows_path} has policy {p.tag!r} with {choice[p.tag]} actions; this run's are "
+            if choice.get(key, now) != now:
+                raise UsageError(f"{rows_path} has policy {p.label!r} with {choice[key]} actions; this run's are "
                                  f"{now}: name it differently with --policy OTHER={p.spec}, or use another --out")
-        done = {(r["policy"], r["scenario"]) for r in done_rows}
+        done = {(r["policy"], r["weights_seed"], r["scenario"]) for r in done_rows}
         scenarios = [load_scenario(f) for f in files]
-        todo = [(p, s) for s in scenarios for p in policies if (p.tag, s.name) not in done]
+        todo = [(p, s) for s in scenarios for p in policies if (p.tag, p.seed, s.name) not in done]
         tracks = args.tracks if args.tracks is not None else len(scenarios) * len(policies) <= TRACKS_AUTO_MAX
         run = _Run(out, total=len(todo))
         skipped = len(scenarios) * len(policies) - len(todo)
         print(f"{len(todo)} episodes to run ({len(scenarios)} files x {len(policies)} policies"
               + (f", {skipped} already in {rows_path}" if skipped else "") + ")", flush=True)
         writer = csv.DictWriter(rows_file, fieldnames=list(COLUMNS))
+        # A bar with an ETA on a terminal (stderr); one line per episode on stdout either way.
+        progress = tqdm(total=len(todo), unit="episode", file=sys.stderr, disable=None, dynamic_ncols=True)
+
+        def echo(text: str) -> None:
+            progress.update(1)
+            progress.write(text, file=sys.stdout)
+
         jobs = []
         for p, s in todo:
             job = _scenario_job(p, s, args, tracks, out)
@@ -895,7 +936,8 @@ def evaluate(args) -> int:
                 run.done += 1
                 run.failed += 1
                 hint = "" if s.unreadable or not s.problems else " (mend the line, or run it without: --lenient)"
-                print(f"[{run.done}/{run.total}] {p.tag} {s.name}: failed: {reason}{hint}", flush=True)
+                progress.update(1)
+                progress.write(f"[{run.done}/{run.total}] {p.label} {s.name}: failed: {reason}{hint}", file=sys.stdout)
                 continue
             job["file_problems"] = list(s.problems)
             jobs.append((p, s, job))
@@ -910,7 +952,7 @@ def evaluate(args) -> int:
 
                 workdir = Path(args.bluesky_dir) if args.bluesky_dir else sim.DEFAULT_WORKDIR
                 plugins = tuple(p.strip().upper() for p in (args.plugins or "").split(",") if p.strip())
-                run_batch(jobs, run, rows_file, n_workers, workdir, plugins)
+                run_batch(jobs, run, rows_file, n_workers, workdir, plugins, echo=echo)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -918,6 +960,8 @@ def evaluate(args) -> int:
             signal.signal(signal.SIGINT, previous_int)
     finally:
         rows_file.close()
+        if progress is not None:
+            progress.close()
     rows = read_rows(rows_path)
     write_summary(out, rows)
     print(f"{run.done} episodes run ({run.failed} failed); {rows_path}, {out / 'summary.md'}"
@@ -947,6 +991,30 @@ def density_bin(case: str, density: int) -> str:
     return next(label for upper, label in density_bins(case) if density <= upper)
 
 
+# Where a bin's density comes from, best first: a property of the scenario, so that a bin holds the same
+# episodes in every policy's column.
+BIN_BASES = {"nominal": "the plan's nominal density (marl_sa files: most flights in the sector at once at their "
+                        "desired CAS)",
+             "none": "the density policy none reached on the file",
+             "own": "the policy's own density (a file with neither: its bins may differ between policies)"}
+
+
+def bin_densities(rows: Sequence[dict]) -> dict[tuple[str, str], tuple[int, str]]:
+    """{(case, scenario): (density, basis)} for the scenarios of ``rows`` that have a scenario-wide density."""
+    out: dict[tuple[str, str], tuple[int, str]] = {}
+    for r in rows:
+        key = (r["case"], r["scenario"])
+        if r.get("nominal_density", "") != "":
+            out[key] = (int(_float(r["nominal_density"])), "nominal")
+        elif r["policy"] == "none" and r["status"] == "ok" and out.get(key, (0, ""))[1] != "nominal":
+            out[key] = (int(_float(r["density"])), "none")
+    return out
+
+
+def _row_density(r: dict, scenario_wide: dict) -> tuple[int, str]:
+    return scenario_wide.get((r["case"], r["scenario"])) or (int(_float(r["density"])), "own")
+
+
 def _case_order(case: str) -> tuple:
     return (airspace.CASES.index(case), "") if case in airspace.CASES else (len(airspace.CASES), case)
 
@@ -958,31 +1026,75 @@ def _float(value) -> float:
         return math.nan
 
 
-def _stats(values: list[float]) -> tuple[float, float]:
-    a = np.asarray([v for v in values if not math.isnan(v)], dtype=float)
-    if a.size == 0:
+BOOTSTRAP_RESAMPLES = 2000
+CI_LEVEL = 0.95
+
+
+def bootstrap_ci(groups: Sequence[Sequence[float]], rng: np.random.Generator,
+                 resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
+    """A percentile interval (CI_LEVEL) of the mean over all values of ``groups`` (one group per weight seed).
+
+    With one group, episodes are resampled; with several, seeds are resampled and then episodes within each
+    drawn seed, so that the interval holds the spread between seeds as well as between episodes."""
+    groups = [np.asarray([v for v in g if not math.isnan(v)], dtype=float) for g in groups]
+    groups = [g for g in groups if g.size]
+    if not groups:
         return math.nan, math.nan
-    return float(a.mean()), float(a.std())  # population std: the spread of the episodes evaluated
+    k = len(groups)
+    sums, counts = np.zeros(resamples), np.zeros(resamples)
+    picks = rng.integers(0, k, size=(resamples, k)) if k > 1 else np.zeros((resamples, 1), dtype=np.int64)
+    for slot in range(k):
+        for j, g in enumerate(groups):
+            reps = np.flatnonzero(picks[:, slot] == j)
+            if reps.size:
+                draw = g[rng.integers(0, g.size, size=(reps.size, g.size))]
+                sums[reps] += draw.sum(axis=1)
+                counts[reps] += g.size
+    lo, hi = np.quantile(sums / counts, [(1 - CI_LEVEL) / 2, (1 + CI_LEVEL) / 2])
+    return float(lo), float(hi)
+
+
+def _stats(groups: Sequence[Sequence[float]], rng: np.random.Generator) -> tuple[float, float, float, float]:
+    """Mean, population std (the spread of the episodes and seeds evaluated) and the bootstrap interval."""
+    a = np.asarray([v for g in groups for v in g if not math.isnan(v)], dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan, math.nan, math.nan
+    return (float(a.mean()), float(a.std()), *bootstrap_ci(groups, rng))
+
+
+def _by_seed(rows: Sequence[dict], key: str) -> list[list[float]]:
+    groups: dict[str, list[float]] = {}
+    for r in rows:
+        groups.setdefault(r.get("weights_seed", ""), []).append(_float(r[key]))
+    return list(groups.values())
 
 
 def summary_rows(rows: Sequence[dict], policies: Sequence[str] | None = None) -> tuple[list[dict], list[str]]:
     """The table: one row per (case, density bin), a case Average, and Overall; columns per policy.
 
-    Only ``ok`` episodes count. Returns (rows, policy order). Each row has ``environment``, ``case``,
-    ``density`` and, per policy P, ``P/episodes`` and ``P/<metric>_mean``, ``P/<metric>_std``.
+    Only ``ok`` episodes count. Bins by `bin_densities` (the basis column says which). Returns (rows, policy
+    order). Each row has ``environment``, ``case``, ``density``, ``basis`` and, per policy P, ``P/episodes``,
+    ``P/seeds``, ``P/density_mean`` (its own) and ``P/<metric>_mean``, ``_std``, ``_ci_low``, ``_ci_high``.
     """
     ok = [r for r in rows if r.get("status") == "ok"]
     if policies is None:
         policies = list(dict.fromkeys(r["policy"] for r in rows))
     cases = sorted({r["case"] for r in ok}, key=_case_order)
+    wide = bin_densities(rows)
+    rng = np.random.default_rng(0)  # the same table from the same rows
 
     def table_row(environment: str, case: str, density: str, sel: list[dict]) -> dict:
-        row = {"environment": environment, "case": case, "density": density}
+        bases = sorted({_row_density(r, wide)[1] for r in sel}, key=list(BIN_BASES).index)
+        row = {"environment": environment, "case": case, "density": density, "basis": "+".join(bases)}
         for p in policies:
             mine = [r for r in sel if r["policy"] == p]
             row[f"{p}/episodes"] = len(mine)
+            row[f"{p}/seeds"] = len({r.get("weights_seed", "") for r in mine})
+            own = [_float(r["density"]) for r in mine]
+            row[f"{p}/density_mean"] = float(np.mean(own)) if own else math.nan
             for key, _ in SUMMARY_METRICS:
-                row[f"{p}/{key}_mean"], row[f"{p}/{key}_std"] = _stats([_float(r[key]) for r in mine])
+                (row[f"{p}/{key}_mean"], row[f"{p}/{key}_std"], row[f"{p}/{key}_ci_low"],
+                 row[f"{p}/{key}_ci_high"]) = _stats(_by_seed(mine, key), rng)
         return row
 
     table = []
@@ -990,7 +1102,7 @@ def summary_rows(rows: Sequence[dict], policies: Sequence[str] | None = None) ->
         env = ENVIRONMENT_LABELS.get(case, case)
         of_case = [r for r in ok if r["case"] == case]
         for _, label in density_bins(case):
-            sel = [r for r in of_case if density_bin(case, int(_float(r["density"]))) == label]
+            sel = [r for r in of_case if density_bin(case, _row_density(r, wide)[0]) == label]
             table.append(table_row(env, case, label, sel))
         table.append(table_row(env, case, "Average", of_case))
     table.append(table_row("Overall", "", "Average", ok))
@@ -998,29 +1110,46 @@ def summary_rows(rows: Sequence[dict], policies: Sequence[str] | None = None) ->
 
 
 def summary_columns(policies: Sequence[str]) -> list[str]:
-    cols = ["environment", "case", "density"]
+    cols = ["environment", "case", "density", "basis"]
     for p in policies:
-        cols.append(f"{p}/episodes")
+        cols += [f"{p}/episodes", f"{p}/seeds", f"{p}/density_mean"]
         for key, _ in SUMMARY_METRICS:
-            cols += [f"{p}/{key}_mean", f"{p}/{key}_std"]
+            cols += [f"{p}/{key}_{s}" for s in ("mean", "std", "ci_low", "ci_high")]
     return cols
 
 
-def _cell(mean: float, std: float) -> str:
-    return "-" if math.isnan(mean) else f"{mean:.3f} ± {std:.3f}"
+# The paper's number formats: NMACs and adherence to 3 decimals, LoS in whole seconds.
+METRIC_DECIMALS = {"nmacs": 3, "speed_adherence": 3, "los_time_s": 0}
+
+
+def _cell(mean: float, std: float, key: str = "nmacs") -> str:
+    d = METRIC_DECIMALS[key]
+    return "-" if math.isnan(mean) else f"{mean:.{d}f} ± {std:.{d}f}"
 
 
 def summary_markdown(table: list[dict], policies: Sequence[str], rows: Sequence[dict]) -> str:
     failed = [r for r in rows if r.get("status") != "ok"]
+    ok = [r for r in rows if r.get("status") == "ok"]
+    wide = bin_densities(rows)
+    used = {}
+    for r in ok:
+        basis = _row_density(r, wide)[1]
+        used[basis] = used.get(basis, 0) + 1
+    seeds = {p: len({r.get("weights_seed", "") for r in ok if r["policy"] == p}) for p in policies}
     lines = [
         "# Evaluation summary (layout of tab:model-safety)",
         "",
-        "Mean ± std (population) over ok episodes. Density: most aircraft in the sector at once. "
-        "Speed adherence: share of aircraft-seconds within 10 kt of the desired CAS. LoS time: pair-seconds "
-        "in loss of separation (5 NM). NMACs: aircraft pairs closer than 500 ft. Episodes: ok episodes per "
-        "policy" + (f". {len(failed)} failed episode(s) are not counted (see episodes.csv)." if failed else "."),
+        "Mean ± std (population) over ok episodes" + (" and weight seeds" if max(seeds.values(), default=1) > 1
+                                                       else "") + "; 95% bootstrap intervals in summary.csv. "
+        "Density bins by " + "; ".join(f"{BIN_BASES[b]} for {n} episode(s)" for b, n in used.items()) + ". "
+        "Speed adherence: share of aircraft-seconds within 10 kt of the desired CAS, 10 kt included. LoS time: "
+        "pair-seconds in loss of separation (5 NM). NMACs: aircraft pairs closer than 500 ft. Episodes: ok "
+        "episodes per policy" + (f". {len(failed)} failed episode(s) are not counted (see episodes.csv)."
+                                 if failed else "."),
         "",
     ]
+    if any(n > 1 for n in seeds.values()):
+        lines[2:2] = ["Weight seeds: " + ", ".join(f"{p} {n}" for p, n in seeds.items()) + ".", ""]
     head = ["Environment", "Density", "Episodes"]
     for p in policies:
         head += [f"{p} {label}" for _, label in SUMMARY_METRICS]
@@ -1033,7 +1162,7 @@ def summary_markdown(table: list[dict], policies: Sequence[str], rows: Sequence[
         counts = [str(row[f"{p}/episodes"]) for p in policies]
         cells = [env, row["density"].replace("<=", "≤"), counts[0] if len(set(counts)) == 1 else "/".join(counts)]
         for p in policies:
-            cells += [_cell(row[f"{p}/{k}_mean"], row[f"{p}/{k}_std"]) for k, _ in SUMMARY_METRICS]
+            cells += [_cell(row[f"{p}/{k}_mean"], row[f"{p}/{k}_std"], k) for k, _ in SUMMARY_METRICS]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -1043,6 +1172,69 @@ def write_summary(out: Path, rows: Sequence[dict], policies: Sequence[str] | Non
     _write_rows(out / "summary.csv", [{k: _fmt(v) for k, v in r.items()} for r in table],
                 summary_columns(policies))
     (out / "summary.md").write_text(summary_markdown(table, policies, rows))
+
+
+def paired_differences(rows: Sequence[dict], a: str, b: str) -> list[dict]:
+    """Policy ``a`` minus policy ``b`` on the scenarios both flew ok, per case and overall.
+
+    Each scenario's value is its mean over the weight seeds evaluated on it. One row per case (and ``overall``)
+    with ``pairs`` and, per metric, ``<metric>_diff`` (mean of a - b), ``_ci_low`` and ``_ci_high`` (bootstrap
+    over the paired scenarios)."""
+    values: dict[tuple[str, str, str], list[dict]] = {}
+    for r in rows:
+        if r.get("status") == "ok" and r["policy"] in (a, b):
+            values.setdefault((r["policy"], r["case"], r["scenario"]), []).append(r)
+
+    def mean_of(key, metric):
+        return float(np.nanmean([_float(r[metric]) for r in values[key]]))
+
+    pairs = sorted({(c, sc) for (p, c, sc) in values if p == a and (b, c, sc) in values},
+                   key=lambda k: (_case_order(k[0]), _natural_key(Path(k[1]))))
+    rng = np.random.default_rng(0)
+    out = []
+    for case in [*dict.fromkeys(c for c, _ in pairs), "overall"]:
+        sel = [k for k in pairs if case in ("overall", k[0])]
+        row = {"case": case, "pairs": len(sel)}
+        for metric, _ in SUMMARY_METRICS:
+            d = np.asarray([mean_of((a, *k), metric) - mean_of((b, *k), metric) for k in sel])
+            d = d[~np.isnan(d)]
+            row[f"{metric}_diff"] = float(d.mean()) if d.size else math.nan
+            row[f"{metric}_ci_low"], row[f"{metric}_ci_high"] = bootstrap_ci([d.tolist()], rng)
+        out.append(row)
+    return out
+
+
+def compare(folder: str, a: str, b: str) -> int:
+    """``python -m marl_sa.evaluate compare DIR A B``: A - B on the same episodes, with 95% intervals."""
+    path = Path(folder) / "episodes.csv"
+    if not path.is_file():
+        raise UsageError(f"compare: no {path} (give an evaluation folder)")
+    rows = read_rows(path)
+    have = list(dict.fromkeys(r["policy"] for r in rows))
+    for name in (a, b):
+        if name not in have:
+            raise UsageError(f"compare: {path} has no policy {name!r}; it has {', '.join(have) or 'none'}")
+    table = paired_differences(rows, a, b)
+    if not table[-1]["pairs"]:
+        raise UsageError(f"compare: {a} and {b} have no scenario that both flew ok in {path}")
+    cols = ["case", "pairs"] + [f"{m}_{s}" for m, _ in SUMMARY_METRICS for s in ("diff", "ci_low", "ci_high")]
+    csv_path = Path(folder) / f"compare-{_tag_safe(a)}-vs-{_tag_safe(b)}.csv"
+    _write_rows(csv_path, [{k: _fmt(v) for k, v in r.items()} for r in table], cols)
+    print(f"{a} minus {b}, paired on the same scenarios (each the mean over its weight seeds); 95% bootstrap "
+          "interval; * where it excludes 0\n")
+    print("| Case | Pairs | " + " | ".join(f"Δ {label}" for _, label in SUMMARY_METRICS) + " |")
+    print("| --- | ---: | " + " | ".join("---:" for _ in SUMMARY_METRICS) + " |")
+    for r in table:
+        cells = []
+        for m, _ in SUMMARY_METRICS:
+            d = METRIC_DECIMALS[m]
+            lo, hi, diff = r[f"{m}_ci_low"], r[f"{m}_ci_high"], r[f"{m}_diff"]
+            star = "*" if lo > 0 or hi < 0 else ""
+            cells.append(f"{diff:+.{d}f} [{lo:+.{d}f}, {hi:+.{d}f}]{star}")
+        print(f"| {ENVIRONMENT_LABELS.get(r['case'], r['case']).replace('Other', r['case'] or 'Other')} | "
+              f"{r['pairs']} | " + " | ".join(cells) + " |")
+    print(f"\n{csv_path}")
+    return EXIT_OK
 
 
 def merge(dirs: Sequence[str], out: str, renames: Sequence[str] = ()) -> int:
@@ -1087,6 +1279,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", nargs="+", action="extend", metavar="POLICY",
                    help="none, mvp, a checkpoint (.safetensors of python -m marl_sa.train, or its run folder), "
                         "or TAG=checkpoint to name its column; several side by side")
+    p.add_argument("--seeds", default="", metavar="0,1,2",
+                   help="weight seeds of the checkpoint paths that hold {seed}: each becomes one column evaluated "
+                        "with every seed's weights (rows say which in weights_seed); its cells are over episodes "
+                        "and seeds, as in the paper's table")
     p.add_argument("--scenarios", nargs="+", action="extend", metavar="DIR_OR_GLOB",
                    help="scenario folders (their *.scn), files or glob patterns")
     p.add_argument("--cases", metavar="a,b,c", help="generate the paper's evaluation sets of these cases "
@@ -1140,12 +1336,26 @@ def build_merge_parser() -> argparse.ArgumentParser:
     return p
 
 
+def build_compare_parser() -> argparse.ArgumentParser:
+    p = _OneLineParser(prog="python -m marl_sa.evaluate compare",
+                       description="Policy A minus policy B on the episodes both flew ok in one evaluation folder: "
+                       "the mean difference in NMACs, speed adherence and LoS time per case and overall, with a 95% "
+                       "bootstrap interval over the paired scenarios. Writes DIR/compare-A-vs-B.csv.")
+    p.add_argument("dir", metavar="DIR", help="an evaluation folder (its episodes.csv)")
+    p.add_argument("a", metavar="A", help="a policy column of DIR")
+    p.add_argument("b", metavar="B", help="another policy column of DIR")
+    return p
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv[:1] == ["merge"]:
             a = build_merge_parser().parse_args(argv[1:])
             return merge(a.dirs, a.out, a.rename)
+        if argv[:1] == ["compare"]:
+            a = build_compare_parser().parse_args(argv[1:])
+            return compare(a.dir, a.a, a.b)
         args = build_parser().parse_args(argv)
         if args.merge:
             return merge(args.merge, args.out, args.rename)

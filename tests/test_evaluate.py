@@ -14,6 +14,7 @@ import csv
 import io
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -290,11 +291,14 @@ def recompute_summary(rows: list[dict]) -> dict:
         labels = ("<=3", "4-6", "7+") if case == "c" else ("<=5", "6-10", "11+")
         return labels[0] if density <= edges[0] else labels[1] if density <= edges[1] else labels[2]
 
+    # A bin is a property of the scenario: the plan's nominal density, else what none reached on it.
+    none_density = {(r["case"], r["scenario"]): r["density"] for r in rows if r["policy"] == "none"
+                    and r["status"] == "ok"}
     groups: dict = {}
     for r in rows:
         if r["status"] != "ok":
             continue
-        d = int(float(r["density"]))
+        d = int(float(r.get("nominal_density") or none_density.get((r["case"], r["scenario"]), r["density"])))
         for key in ((r["case"], bin_of(r["case"], d)), (r["case"], "Average"), ("overall", "Average")):
             for metric in ("nmacs", "speed_adherence", "los_time_s"):
                 groups.setdefault((*key, r["policy"], metric), []).append(float(r[metric]))
@@ -346,11 +350,18 @@ def test_summary_bins_and_means_agree_on_every_bin(tmp_path):
     assert check_summary_csv(tmp_path, rows) > 100
     assert E.density_bin("c", 3) == "<=3" and E.density_bin("c", 4) == "4-6" and E.density_bin("c", 7) == "7+"
     assert E.density_bin("a", 5) == "<=5" and E.density_bin("a", 10) == "6-10" and E.density_bin("a", 11) == "11+"
-    md = (tmp_path / "summary.md").read_text().splitlines()
-    table = [ln for ln in md if ln.startswith("| ")]
+    text = (tmp_path / "summary.md").read_text()
+    table = [ln for ln in text.splitlines() if ln.startswith("| ")]
     assert table[0].startswith("| Environment | Density | Episodes | none NMACs | none Speed Adher.")
     assert [ln.split("|")[2].strip() for ln in table[2:6]] == ["≤5", "6-10", "11+", "Average"]
     assert table[-1].startswith("| Overall | Average |")
+    # Every policy has the same episodes in a bin, and the table says how bins were made.
+    for ln in table[2:]:
+        assert "/" not in ln.split("|")[3], ln
+    assert "Density bins by the density policy none reached on the file" in text
+    # The paper's formats: 3 decimals for NMACs and adherence, whole seconds of LoS.
+    cells = table[-1].split("|")[4:7]
+    assert re.fullmatch(r" \d+\.\d{3} ± \d+\.\d{3} ", cells[0]) and re.fullmatch(r" \d+ ± \d+ ", cells[2]), cells
 
 
 def test_resume_skips_what_is_done(batch, tmp_path, bluesky_workdir):
@@ -374,7 +385,8 @@ def test_resume_skips_what_is_done(batch, tmp_path, bluesky_workdir):
 
 def test_a_torn_last_row_is_dropped_on_resume(tmp_path):
     path = tmp_path / "episodes.csv"
-    path.write_text(",".join(E.COLUMNS) + "\n" + ",".join(["none", "s1"] + [""] * (len(E.COLUMNS) - 2)) + "\nnone,s2,a")
+    path.write_text(",".join(E.COLUMNS) + "\n" + ",".join(["none", "", "s1"] + [""] * (len(E.COLUMNS) - 3))
+                    + "\nnone,,s2,a")
     rows, f = E._open_rows(path, retry_failed=False)
     f.close()
     assert [r["scenario"] for r in rows] == ["s1"]
@@ -747,3 +759,76 @@ def test_kill_anywhere_then_resume_gives_every_row_once_and_no_orphans(tmp_path,
     assert len(keys) == len(set(keys)) == 2 * n_files and all(r["status"] == "ok" for r in rows)
     assert not orphans, f"{len(orphans)} workers outlived their killed evaluation"
     print(f"\n{kills} kills, every one of the {len(keys)} rows once, no orphans")
+
+
+def synthetic_rows(policies: dict[str, float], n: int = 200, seeds=("",), rng=None) -> list[dict]:
+    """ok rows of case a: speed_adherence = the policy's level + N(0, 0.1) noise shared by scenario."""
+    rng = rng or np.random.default_rng(3)
+    noise = rng.normal(0.0, 0.1, n)
+    rows = []
+    for policy, level in policies.items():
+        for seed in seeds:
+            for k in range(n):
+                r = {c: "" for c in E.COLUMNS}
+                r.update(policy=policy, weights_seed=seed, scenario=f"a_0_{k}", case="a", status="ok",
+                         nominal_density=str(1 + k % 20), density=str(1 + (k * 7) % 20), nmacs="0",
+                         los_time_s=f"{100 + 10 * k % 50}", speed_adherence=f"{level + noise[k]:.6f}")
+                rows.append(r)
+    return rows
+
+
+def test_bootstrap_interval_covers_the_mean_at_its_nominal_width():
+    rng = np.random.default_rng(0)
+    x = rng.normal(5.0, 2.0, 400)
+    lo, hi = E.bootstrap_ci([x.tolist()], np.random.default_rng(1))
+    half = 1.96 * x.std() / math.sqrt(x.size)
+    assert lo < x.mean() < hi and (hi - lo) / 2 == pytest.approx(half, rel=0.15)
+    # Seeds that disagree widen the interval beyond the episodes' own spread.
+    seeds = [(x[:100] + shift).tolist() for shift in (-1.0, 0.0, 1.0)]
+    lo3, hi3 = E.bootstrap_ci(seeds, np.random.default_rng(1))
+    pooled = np.concatenate(seeds)
+    assert hi3 - lo3 > 2 * 1.96 * pooled.std() / math.sqrt(pooled.size)
+
+
+def test_summary_bins_by_nominal_density_and_pools_weight_seeds(tmp_path):
+    rows = synthetic_rows({"none": 0.5}) + synthetic_rows({"tf": 0.7}, seeds=("0", "1", "2"))
+    E.write_summary(tmp_path, rows)
+    check_summary_csv(tmp_path, rows)
+    table = list(csv.DictReader(open(tmp_path / "summary.csv", newline="")))
+    avg = next(t for t in table if t["case"] == "a" and t["density"] == "Average")
+    assert avg["basis"] == "nominal" and avg["none/episodes"] == "200" and avg["tf/episodes"] == "600"
+    assert avg["tf/seeds"] == "3" and avg["none/seeds"] == "1"
+    lo, mean, hi = (float(avg[f"tf/speed_adherence_{k}"]) for k in ("ci_low", "mean", "ci_high"))
+    assert lo < mean < hi
+    text = (tmp_path / "summary.md").read_text()
+    assert "Weight seeds: none 1, tf 3." in text and "nominal density" in text
+
+
+def test_compare_gives_the_paired_difference_with_its_interval(tmp_path, capsys):
+    rows = synthetic_rows({"tf": 0.7, "none": 0.5}, seeds=("",))
+    E._write_rows(tmp_path / "episodes.csv", rows)
+    assert E.main(["compare", str(tmp_path), "tf", "none"]) == E.EXIT_OK
+    out = capsys.readouterr().out
+    diff = list(csv.DictReader(open(tmp_path / "compare-tf-vs-none.csv", newline="")))
+    overall = diff[-1]
+    # The shared per-scenario noise cancels in the pairing: the difference is exactly 0.2 with no spread.
+    assert overall["pairs"] == "200" and float(overall["speed_adherence_diff"]) == pytest.approx(0.2, abs=1e-6)
+    assert float(overall["speed_adherence_ci_high"]) - float(overall["speed_adherence_ci_low"]) < 1e-5
+    assert "+0.200 [+0.200, +0.200]*" in out
+    assert E.main(["compare", str(tmp_path), "tf", "mvp"]) == E.EXIT_USAGE
+    assert "has no policy 'mvp'; it has tf, none" in capsys.readouterr().err
+
+
+def test_seeds_make_one_column_of_several_checkpoints(tmp_path):
+    for s in ("0", "1"):
+        (tmp_path / f"transformer-1-s{s}").mkdir()
+        (tmp_path / f"transformer-1-s{s}" / "policy.safetensors").write_bytes(b"")
+    pols = E.resolve_policies(["none", str(tmp_path / "transformer-1-s{seed}")], ["0", "1"])
+    assert [(p.tag, p.seed, p.label) for p in pols] == [
+        ("none", "", "none"), ("transformer-1", "0", "transformer-1-s0"), ("transformer-1", "1", "transformer-1-s1")]
+    with pytest.raises(E.UsageError, match="needs --seeds"):
+        E.resolve_policies([str(tmp_path / "transformer-1-s{seed}")])
+    with pytest.raises(E.UsageError, match="no --policy path holds"):
+        E.resolve_policies(["none"], ["0"])
+    with pytest.raises(E.UsageError, match="no checkpoint"):
+        E.resolve_policies([str(tmp_path / "transformer-1-s{seed}")], ["0", "2"])
