@@ -237,11 +237,19 @@ def _base_axes(ep: Episode, ax) -> None:
     ax.grid(True, lw=0.3, alpha=0.5)
 
 
+# One CAS colour scale for every picture, so that two of them side by side compare: from a hover to the EC35's top
+# CAS (its TAS limit of 71.95 m/s is 136.85 kt CAS at the paper's flight level). Faster aircraft (BlueSky's
+# airliner scenarios) widen it to the next CAS_SCALE_STEP_KT above their top speed.
+CAS_SCALE_KT = (0.0, 140.0)
+CAS_SCALE_STEP_KT = 50.0
+
+
 def cas_norm(ep: Episode) -> Normalize:
-    """The CAS colour scale: the speeds flown, at least 10 kt wide so that constant speeds show one colour."""
-    lo, hi = math.floor(float(ep.cas_kt.min())), math.ceil(float(ep.cas_kt.max()))
-    if hi - lo < 10:
-        lo, hi = max(0, lo - 5), max(0, lo - 5) + 10
+    """The CAS colour scale (kt): CAS_SCALE_KT, widened only for aircraft faster than its top."""
+    lo, hi = CAS_SCALE_KT
+    top = float(np.nanmax(ep.cas_kt)) if ep.cas_kt.size else hi
+    if top > hi:
+        hi = math.ceil(top / CAS_SCALE_STEP_KT) * CAS_SCALE_STEP_KT
     return Normalize(vmin=lo, vmax=hi)
 
 
@@ -407,8 +415,10 @@ def configuration(run_dir: Path) -> tuple[str, str]:
             for name, value in sorted((cfg.get("ppo") or {}).items()):
                 if value != _ppo_defaults().get(name, value):
                     key, label = f"{key}+{name}={value}", f"{label}, {name} {value}"
-            if cfg.get("init_from"):
-                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {cfg['init_from']}"
+            if cfg.get("init_from"):  # labelled by the run (or file) it started from, not by a local path
+                start = Path(str(cfg["init_from"]))
+                start_name = start.parent.name if start.stem in ("policy", "checkpoint_last") else start.stem
+                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {start_name}"
             shape = (cfg.get("envs"), cfg.get("horizon"))
             if None not in shape and shape != PAPER_ROLLOUT:  # the same env-seconds cut another way still differ
                 key, label = f"{key}/{shape[0]}x{shape[1]}", f"{label}, {shape[0]} envs x {shape[1]} s"
@@ -462,15 +472,33 @@ def read_curves(run_dir: Path) -> dict[str, np.ndarray]:
         except ValueError as err:
             raise UsageError(f"{path}: column {name}: {err}; the file is damaged") from err
 
-    return {"update": col("update"), "lambda_return": col("lambda_return"), "entropy": col("entropy")}
+    curves = {"update": col("update"), "lambda_return": col("lambda_return"), "entropy": col("entropy")}
+    if "env_steps" in fieldnames:
+        curves["env_steps"] = col("env_steps")
+    return curves
 
 
-def plot_curves(run_dirs: Sequence[Path], out_png: Path, alpha: float = EMA_ALPHA) -> Path:
-    """lambda-return and entropy per update: per configuration the EMA-smoothed mean over seeds, min-max band."""
+X_AXES = {"update": "update", "env-seconds": "env-seconds (simulated aircraft-environment seconds)"}
+
+
+def run_folders(paths: Sequence[Path]) -> tuple[list[Path], list[Path]]:
+    """(run folders, the rest): a run folder holds a metrics.csv; ``checkpoints/*`` also matches files."""
+    runs = [Path(p) for p in paths if (Path(p) / "metrics.csv").is_file()]
+    return runs, [Path(p) for p in paths if Path(p) not in runs]
+
+
+def plot_curves(run_dirs: Sequence[Path], out_png: Path, alpha: float = EMA_ALPHA, x: str = "update") -> Path:
+    """lambda-return and entropy per update (or env-second): per configuration the EMA-smoothed mean over seeds,
+    min-max band."""
     groups: dict[str, tuple[str, list[dict]]] = {}
     for d in run_dirs:
         key, label = configuration(Path(d))
-        groups.setdefault(key, (label, []))[1].append(read_curves(Path(d)))
+        curves = read_curves(Path(d))
+        if x == "env-seconds":
+            if "env_steps" not in curves:
+                raise UsageError(f"{d}: its metrics.csv has no env_steps column for --x env-seconds")
+            curves["update"] = curves["env_steps"]
+        groups.setdefault(key, (label, []))[1].append(curves)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120)
     colours = plt.get_cmap("tab10")
     for c, (_, (label, runs)) in enumerate(sorted(groups.items())):
@@ -487,7 +515,7 @@ def plot_curves(run_dirs: Sequence[Path], out_png: Path, alpha: float = EMA_ALPH
     for ax, title, ylabel in zip(axes, ("(a) lambda-return", "(b) policy entropy"),
                                  ("mean lambda-return", "entropy (nats)"), strict=True):
         ax.set_title(title)
-        ax.set_xlabel("update")
+        ax.set_xlabel(X_AXES[x])
         ax.set_ylabel(ylabel)
         ax.grid(True, lw=0.3, alpha=0.5)
     # Below both panels, one configuration a line: labels are long and would hide the curves inside a panel.
@@ -540,6 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
     c.add_argument("--out", type=Path, required=True, metavar="PNG")
     c.add_argument("--alpha", type=float, default=EMA_ALPHA, help=f"EMA smoothing (default {EMA_ALPHA})")
+    c.add_argument("--x", choices=tuple(X_AXES), default="update", help="x axis: update (default) or env-seconds "
+                   "(runs whose updates differ in env-seconds compare on the same axis)")
     return p
 
 
@@ -558,7 +588,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.gif:
                 print(animate_episode(ep, args.scenario, tag, png.with_suffix(".gif"), args.frames))
         else:
-            print(plot_curves(args.runs, args.out, args.alpha))
+            runs, others = run_folders(args.runs)
+            if not runs:
+                raise UsageError(f"no run folder (with a metrics.csv of python -m marl_sa.train) among "
+                                 f"{', '.join(map(str, args.runs[:4]))}" + (", ..." if len(args.runs) > 4 else ""))
+            if others:
+                print(f"skipped {len(others)} path(s) that are not run folders: "
+                      f"{', '.join(map(str, others[:4]))}" + (", ..." if len(others) > 4 else ""), file=sys.stderr)
+            print(plot_curves(runs, args.out, args.alpha, args.x))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -132,7 +132,7 @@ def test_ema_and_configurations(tmp_path):
     key, label = plots.configuration(a)
     assert key.startswith("transformer-2@fast+signed+alpha_conflict=0.5<")
     assert label == ("2-layer transformer, fast backend, signed speed deviation, alpha_conflict 0.5, "
-                     "from checkpoints/transformer-1/policy")
+                     "from transformer-1")
     # And runs whose updates cut the env-seconds into other environments x seconds.
     (a / "config.json").write_text(json.dumps(dict(cfg, envs=64, horizon=512)))
     assert plots.configuration(a) == ("transformer-2/64x512", "2-layer transformer, 64 envs x 512 s")
@@ -201,3 +201,28 @@ def test_curves_on_an_empty_or_damaged_metrics_csv_say_so_in_one_line(tmp_path, 
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and says in err and str(run / "metrics.csv") in err, err
     assert not out.exists()
+
+
+def test_the_cas_colour_scale_is_the_same_in_every_picture(tmp_path):
+    write_episode(tmp_path / "slow", policy="none")
+    write_episode(tmp_path / "fast", policy="tf")
+    slow, _ = plots.load_episode(tmp_path / "slow", "cross")
+    fast, _ = plots.load_episode(tmp_path / "fast", "cross")
+    fast.cas_kt[:] = 130.0
+    norms = [plots.cas_norm(ep) for ep in (slow, fast)]
+    assert {(n.vmin, n.vmax) for n in norms} == {plots.CAS_SCALE_KT}
+    fast.cas_kt[:] = 260.0  # an airliner scenario widens it, to a round number
+    assert (plots.cas_norm(fast).vmin, plots.cas_norm(fast).vmax) == (0.0, 300.0)
+
+
+def test_curves_skip_what_is_not_a_run_and_plot_against_env_seconds(tmp_path, capsys):
+    runs = [write_run(tmp_path / f"transformer-1-s{s}", "transformer", 1, [1.0, 2.0, 3.0], s) for s in (0, 1)]
+    (tmp_path / "README.md").write_text("# checkpoints\n")
+    (tmp_path / "not-a-run").mkdir()
+    out = tmp_path / "c.png"
+    paths = [*map(str, runs), str(tmp_path / "README.md"), str(tmp_path / "not-a-run")]
+    assert plots.main(["curves", *paths, "--out", str(out), "--x", "env-seconds"]) == plots.EXIT_OK
+    assert "skipped 2 path(s) that are not run folders" in capsys.readouterr().err
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    curves = plots.read_curves(runs[0])
+    assert list(curves["env_steps"]) == [0.0, 100.0, 200.0]
