@@ -13,8 +13,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-SHIPPED = REPO / "checkpoints" / "transformer-1" / "policy"
+from marl_sa.resources import default_policy
+
+SHIPPED = default_policy()
 
 
 def _run(*args: str) -> None:

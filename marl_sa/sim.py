@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import geo
+from marl_sa import geo, resources
 from marl_sa.units import FT_TO_M, NM_TO_M
 
-PLUGIN_DIR = Path(__file__).resolve().parent.parent / "plugins"
+PLUGIN_DIR = resources.plugin_dir()
 DEFAULT_WORKDIR = Path(os.environ.get("MARL_SA_BLUESKY_DIR", Path.cwd() / ".bluesky"))
 
 _bs = None  # the bluesky module once this process initialised or joined it
