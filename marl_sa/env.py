@@ -33,6 +33,7 @@ from pettingzoo import ParallelEnv
 
 from marl_sa import airspace, sim
 from marl_sa.controller import Controller, ControllerConfig, Tick
+from marl_sa.units import KT_TO_MPS, NM_TO_M
 
 N_ACTIONS = 3
 INTRUDER_DIM = 7
@@ -97,10 +98,14 @@ class SeparationEnv(ParallelEnv):
     :class:`marl_sa.airspace.EpisodePlan` whose callsigns are among ``possible_agents``.
     """
 
-    metadata = {"name": "marl_sa_separation_v0", "render_modes": []}
+    metadata = {"name": "marl_sa_separation_v0", "render_modes": ["rgb_array"]}
 
     def __init__(self, config: EnvConfig | None = None, seed: int | None = None, workdir=None, *,
-                 hold: str | None = None):
+                 hold: str | None = None, render_mode: str | None = None):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode {render_mode!r}: one of None, {', '.join(self.metadata['render_modes'])}")
+        self.render_mode = render_mode
+        self._track: list[tuple] = []  # (time_s, callsign, east_m, north_m, alt_m, cas_mps) a second, to render
         self.config = config or EnvConfig()
         # The plugin's controller runs here in-process (self.controller); the plugin itself is not loaded,
         # or its own timed function would extract and remove a second time.
@@ -152,6 +157,7 @@ class SeparationEnv(ParallelEnv):
         self._sim.reset(episode_seed, self.config.settings, plan.centre_lat_deg, plan.centre_lon_deg)
         self.controller.reset()
         self._snap, self._snap_removed = None, {}
+        self._track = []
         self.agents = []
         _, tick = self._advance()
         self.agents = list(tick.callsigns)
@@ -232,6 +238,9 @@ class SeparationEnv(ParallelEnv):
             if tick.removed:
                 sim.delete(tick.removed)
             self._snap, self._snap_removed = snap, tick.removed
+            if self.render_mode is not None:
+                self._track += zip([snap.time_s] * snap.n, snap.callsigns, snap.pos_m[:, 0], snap.pos_m[:, 1],
+                                   snap.alt_m, snap.cas_mps, strict=True)
             if first is None:
                 first = tick
             if tick.callsigns or not self._pending or snap.time_s >= self._limit_s:
@@ -239,9 +248,31 @@ class SeparationEnv(ParallelEnv):
         self.tick = tick
         return first, tick
 
+    def render(self):
+        """``render_mode="rgb_array"``: the episode so far as the evaluation's picture (marl_sa.plots), (H, W, 3)
+        uint8: every track coloured by CAS, the stretches in loss of separation, the closest approach."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without a render_mode: make the env with render_mode='rgb_array'")
+            return None
+        from marl_sa import plots  # matplotlib only for those who render
+
+        rows = sorted(self._track, key=lambda r: (r[0], r[1]))
+        cols = list(zip(*rows, strict=True)) if rows else [[] for _ in range(6)]
+        plan = self.plan
+        ep = plots.Episode(
+            time_s=np.asarray(cols[0], float), callsign=np.asarray(cols[1], str),
+            east_nm=np.asarray(cols[2], float) / NM_TO_M, north_nm=np.asarray(cols[3], float) / NM_TO_M,
+            alt_m=np.asarray(cols[4], float), cas_kt=np.asarray(cols[5], float) / KT_TO_MPS,
+            routes_nm=[np.asarray(r) / NM_TO_M for r in plan.routes] if plan is not None else [],
+            sector_radius_nm=airspace.SECTOR_RADIUS_M / NM_TO_M,
+            meta={"case": self.config.case, "status": f"t = {self._sim.time_s():.0f} s, {len(self.agents)} aircraft "
+                  "flying"})
+        return plots.episode_rgb(ep, "SeparationEnv", "chosen by the caller")
+
     def close(self):
         # BlueSky lives as long as the process; a later SeparationEnv in it reuses the simulation.
         self._sim.release()
+
 
     # --- internals --------------------------------------------------------------------------------------
     def _spawn_due(self) -> None:
@@ -310,3 +341,7 @@ def _rows(tick: Tick, keep: np.ndarray) -> Tick:
         vmax_mps=tick.vmax_mps[keep],
     )
 
+
+def parallel_env(**kwargs) -> SeparationEnv:
+    """PettingZoo's factory convention: ``marl_sa.env.parallel_env(render_mode="rgb_array")``."""
+    return SeparationEnv(**kwargs)

@@ -266,6 +266,24 @@ def _first_positions(ep: Episode, tol_nm: float = 1.0) -> dict[tuple[float, floa
 
 def plot_episode(ep: Episode, scenario: str, tag: str, out_png: Path) -> Path:
     """The top-down picture of one episode as PNG."""
+    fig = episode_figure(ep, scenario, tag)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)
+    return out_png
+
+
+def episode_rgb(ep: Episode, scenario: str, tag: str) -> np.ndarray:
+    """The picture of `plot_episode` as an RGB array (H, W, 3) uint8: the env's ``render()``."""
+    fig = episode_figure(ep, scenario, tag)
+    fig.canvas.draw()
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return rgb
+
+
+def episode_figure(ep: Episode, scenario: str, tag: str):
+    """The top-down picture of one episode: tracks coloured by CAS, LoS stretches, the closest approach."""
     sep = separation(ep)
     fig, ax = plt.subplots(figsize=(8.5, 8.2), dpi=120)
     _base_axes(ep, ax)
@@ -311,10 +329,7 @@ def plot_episode(ep: Episode, scenario: str, tag: str, out_png: Path) -> Path:
     fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.8, label="CAS (kt)")
     ax.set_title(_title(ep, scenario, tag), fontsize=9)
     fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png)
-    plt.close(fig)
-    return out_png
+    return fig
 
 
 def animate_episode(ep: Episode, scenario: str, tag: str, out_gif: Path, frames: int = GIF_FRAMES,

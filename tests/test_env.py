@@ -220,6 +220,29 @@ def case_api():
                           possible=len(env.possible_agents))
     return runs
 
+def case_render():
+    from marl_sa.env import parallel_env
+    for env in _envs.values():  # one BlueSky: the other envs of this process step aside
+        env.close()
+    plan = make_plan(flight(0, 0, [[-3, 0], [3, 0]], 100), flight(1, 0, [[0, -3], [0, 3]], 100))
+    env = parallel_env(render_mode="rgb_array", seed=0, workdir=WORKDIR)
+    env.reset(options={"plan": plan})
+    for _ in range(60):
+        env.step({a: 1 for a in env.agents})
+    img = env.render()
+    quiet = SeparationEnv(EnvConfig(), seed=0, workdir=WORKDIR)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        none = quiet.render()
+    try:
+        SeparationEnv(render_mode="human", workdir=WORKDIR)
+        bad = None
+    except ValueError as exc:
+        bad = str(exc)
+    return dict(shape=list(img.shape), dtype=str(img.dtype), distinct=int(len(np.unique(img.reshape(-1, 3), axis=0))),
+                none=none, warned=[str(w.message) for w in caught], bad=bad, mode=env.render_mode,
+                modes=env.metadata["render_modes"])
+
 import time
 result, wall_s = {}, {}
 for name in ARGS["cases"]:
@@ -233,7 +256,7 @@ result["wall_s"] = wall_s
 emit(result)
 '''
 
-CASES = ("nmac", "destination", "eta", "truncation", "spawn_clearance", "seeding", "bad_plan", "api")
+CASES = ("nmac", "destination", "eta", "truncation", "spawn_clearance", "seeding", "bad_plan", "api", "render")
 
 
 @pytest.fixture(scope="module")
@@ -406,3 +429,12 @@ def test_config_is_checked_where_it_is_made():
     plan = airspace.EpisodePlan("training", 0, 0, routes=(stranger.waypoints_m,), flights=(stranger,))
     with pytest.raises(ValueError, match="XY123"):
         EnvConfig(plan=plan)
+
+
+def test_render_draws_the_episode_so_far_as_an_rgb_array(cases):
+    out = section(cases, "render")
+    assert out["mode"] == "rgb_array" and out["modes"] == ["rgb_array"]
+    h, w, c = out["shape"]
+    assert c == 3 and h > 400 and w > 400 and out["dtype"] == "uint8" and out["distinct"] > 50
+    assert out["none"] is None and any("render_mode" in m for m in out["warned"])
+    assert out["bad"] and "one of None, rgb_array" in out["bad"]
