@@ -16,6 +16,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import select
+import signal
 import time
 import traceback
 from typing import NamedTuple
@@ -128,7 +129,27 @@ class _Server:
         return out.rewards.tobytes(), flags, finished, final, self.episode, _pack(env.tick)
 
 
-def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S) -> None:
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux), and end it now if that has happened.
+
+    The pipe's EOF ends a worker only once it reads the pipe: a worker still starting BlueSky (seconds), or
+    one inside a long step, outlives a killed parent without this."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):  # no prctl: the pipe's EOF still ends the worker
+        pass
+    if os.getppid() != parent_pid:  # the parent died before the request: no signal will come
+        os._exit(0)
+
+
+def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _die_with(parent_pid)
     # Imported here: the parent needs no BlueSky, each child has its own.
     from marl_sa.env import SeparationEnv
 
@@ -165,7 +186,10 @@ class VectorEnv:
     loop, experiments/bench_polling.py). Its price: this process's BlueSky then belongs to the vector env
     until close() (no SeparationEnv may be made in it meanwhile, and none may have been made in it before),
     and environment 0 has no step timeout (a hang in it is a hang of this process). The batches are the
-    same either way."""
+    same either way.
+
+    A worker dies with this process, even one busy starting BlueSky (a parent-death signal), and with the
+    thread that made the VectorEnv (Linux's rule for that signal): make it in the thread that keeps it."""
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
                  step_timeout_s: float = 300.0, spin_s: float = SPIN_S, in_process: bool = False):
@@ -188,7 +212,7 @@ class VectorEnv:
         self._conns, self._procs, self._pollers = [None] * n_envs, [None] * n_envs, [None] * n_envs
         for k in remote:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, self.config, self.seeds[k], workdir, spin_s),
+            proc = ctx.Process(target=_worker, args=(child, self.config, self.seeds[k], workdir, spin_s, os.getpid()),
                                name=f"marl-sa-env-{k}", daemon=True)
             proc.start()
             child.close()
@@ -219,16 +243,15 @@ class VectorEnv:
             _spin_until_readable(poller, self._parent_spin_s)
         while not poller.poll(POLL_S * 1000.0):
             if not proc.is_alive():
-                raise WorkerError(f"environment worker {k} (pid {proc.pid}) died with exit code "
-                                  f"{proc.exitcode}; its episode is lost, close() and start again")
+                raise WorkerError(f"environment worker {k} (pid {proc.pid}) {_how_it_ended(proc)}; its episode is lost")
             if time.monotonic() > deadline:
                 raise WorkerError(f"environment worker {k} (pid {proc.pid}) did not answer in {timeout_s:.0f} s")
         try:
             status, payload = conn.recv()
         except (EOFError, OSError) as exc:  # OSError: a worker that died mid-message resets the pipe
             proc.join(1.0)  # its exit code, when it has one
-            raise WorkerError(f"environment worker {k} (pid {proc.pid}) closed its pipe (exit code "
-                              f"{proc.exitcode})") from exc
+            raise WorkerError(f"environment worker {k} (pid {proc.pid}) {_how_it_ended(proc)}; its episode is "
+                              "lost") from exc
         if status != "ok":
             raise WorkerError(f"environment worker {k} failed:\n{payload}")
         return payload
@@ -248,8 +271,9 @@ class VectorEnv:
         try:
             self._conns[k].send(msg)
         except (BrokenPipeError, OSError) as exc:
-            raise WorkerError(f"environment worker {k} (pid {self._procs[k].pid}) is gone (exit code "
-                              f"{self._procs[k].exitcode})") from exc
+            self._procs[k].join(1.0)
+            raise WorkerError(f"environment worker {k} (pid {self._procs[k].pid}) "
+                              f"{_how_it_ended(self._procs[k])}") from exc
 
     def _check_usable(self) -> None:
         if self._closed:
@@ -368,6 +392,19 @@ class VectorEnv:
             self.close(timeout_s=2.0)
         except Exception:
             pass
+
+
+def _how_it_ended(proc) -> str:
+    """A worker's end in words, from its exit code (negative: the signal that killed it)."""
+    code = proc.exitcode
+    if code is None:
+        return "closed its pipe"
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
 
 
 def _assemble(packs, envs, episodes: np.ndarray) -> Batch:

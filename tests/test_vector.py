@@ -231,7 +231,7 @@ def test_killed_worker_raises_within_10_s_and_close_reaps(workdir):
         inside = descendants(workers)
         os.kill(workers[1], signal.SIGKILL)
         t0 = time.monotonic()
-        with pytest.raises(WorkerError, match=f"worker 1 \\(pid {workers[1]}\\)"):
+        with pytest.raises(WorkerError, match=f"worker 1 \\(pid {workers[1]}\\) was killed by SIGKILL"):
             vec.step(np.ones(len(out.batch.callsigns), np.int64))
         assert time.monotonic() - t0 < 10.0
         with pytest.raises(WorkerError, match="failed before"):  # the survivor is out of step: no going on
@@ -301,6 +301,39 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path, workdir):
         parent.kill()  # no close(), no atexit: the workers must notice on their own
         parent.wait(10)
         assert_gone(set(workers) | inside, zombies_ok=True)
+    finally:
+        parent.kill()
+
+
+STOPPED_CHILD_SCRIPT = r'''
+import os, signal, sys, time
+from marl_sa.vector import _die_with
+parent = os.getpid()
+read, write = os.pipe()
+child = os.fork()
+if child == 0:
+    _die_with(parent)
+    os.write(write, b"x")
+    os.kill(os.getpid(), signal.SIGSTOP)  # deaf from here on: no pipe read, no EOF noticed
+    os._exit(0)
+os.read(read, 1)
+print("CHILD", child, flush=True)
+time.sleep(600)
+'''
+
+
+def test_a_worker_that_reads_no_pipe_dies_with_its_parent(tmp_path):
+    """A worker starting BlueSky reads no pipe for seconds; the parent-death signal ends it all the same
+    (here a stopped process, which nothing but SIGKILL ends)."""
+    parent = subprocess.Popen([sys.executable, "-c", STOPPED_CHILD_SCRIPT], stdout=subprocess.PIPE, text=True,
+                              cwd=REPO)
+    try:
+        line = parent.stdout.readline()
+        assert line.startswith("CHILD"), line
+        child = int(line.split()[1])
+        parent.kill()
+        parent.wait(10)
+        assert_gone([child], zombies_ok=True)
     finally:
         parent.kill()
 
