@@ -29,7 +29,7 @@ import torch
 
 from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
-from marl_sa.env import EnvConfig
+from marl_sa.env import INTRUDER_DIM, EnvConfig
 from marl_sa.metrics import ADHERENCE_TOL_MPS, HOVER_CAS_MPS
 from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
@@ -49,6 +49,24 @@ METRIC_COLUMNS = (
 # runs) may change between the parts of a run.
 RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
                 *REWARD_FIELDS, "ppo", "policy_config")
+# The ranges of the integer flags (inclusive): wide around the paper's values (1-3 layers, 8 envs, 4096 s), narrow
+# enough that a typo is refused at once rather than met as a traceback, a crash or hours of swapping. Whether
+# a run fits in memory is checked apart (`memory_needed_bytes`).
+LIMITS = {
+    "layers": (1, 3),  # the paper's encoder depths
+    "updates": (1, 1_000_000),
+    "envs": (1, 1024),
+    "horizon": (1, 86_400),  # a simulated day per environment and update
+    "seed": (0, 2**32 - 1),  # numpy's SeedSequence takes no negative seed
+    "threads": (1, 256),  # more than the cores never helped; 100000 crashed torch's thread pool
+}
+# Memory per rollout row (one agent, one second), measured 1342 B with 19 intruders: its intruder features twice
+# (as observed, then padded into the batch: 29 B per intruder each) and about 320 B of keys and scalars.
+ROW_FIXED_BYTES = 320
+# Memory per environment besides the rollout: a BlueSky worker process (measured 293 MB resident after 600 s)
+# or the fast backend's share of its arrays (measured 21 kB).
+ENV_BYTES = {"bluesky": 300_000_000, "fast": 64_000}
+BASE_BYTES = 500_000_000  # the trainer with torch, at its smallest (measured 350 MB resident)
 
 
 @dataclass
@@ -166,11 +184,14 @@ def parse_args(argv=None) -> Args:
     p = argparse.ArgumentParser(prog="python -m marl_sa.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", choices=("transformer", "attention"), default=Args.policy)
-    p.add_argument("--layers", type=int, default=Args.layers, help="transformer encoder layers (1, 2, 3)")
-    p.add_argument("--updates", type=int, default=Args.updates, help="PPO updates (paper: 200)")
-    p.add_argument("--envs", type=int, default=Args.envs, help="parallel environments (paper: 8)")
-    p.add_argument("--horizon", type=int, default=Args.horizon, help="seconds per env per update (paper: 4096)")
-    p.add_argument("--seed", type=int, default=Args.seed)
+    p.add_argument("--layers", type=int, default=Args.layers, help="transformer encoder layers, 1 to 3")
+    p.add_argument("--updates", type=int, default=Args.updates, help="PPO updates, 1 to 1000000 (paper: 200)")
+    p.add_argument("--envs", type=int, default=Args.envs,
+                   help="parallel environments, 1 to 1024 (paper: 8); with --horizon, refused where the rollout "
+                        "would not fit in the memory available")
+    p.add_argument("--horizon", type=int, default=Args.horizon,
+                   help="simulated seconds per env per update, 1 to 86400 (paper: 4096)")
+    p.add_argument("--seed", type=int, default=Args.seed, help="0 to 4294967295")
     p.add_argument("--out", default=None, help="run directory (default runs/<policy>-<layers>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
     p.add_argument("--backend", choices=BACKENDS, default=Args.backend,
@@ -180,7 +201,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--env-in-process", choices=("auto", "yes", "no"), default=Args.env_in_process,
                    help="bluesky backend: run environment 0 in this process instead of a worker (auto: when "
                         "--envs is no more than the cores; the batches are the same either way)")
-    p.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
+    p.add_argument("--threads", type=int, default=Args.threads, help="torch threads, 1 to 256")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the transformer's encoder layers: a faster PPO update at --threads 1 "
                         "(measured 1.12x; 0.97x at 2 threads), the same arithmetic up to rounding; needs a C++ "
@@ -241,9 +262,12 @@ def parse_args(argv=None) -> Args:
         p.error("--lookahead-s must be a finite number of seconds > 0")
     if args.init_from is not None and args.resume:
         p.error("--init-from starts a run; --resume continues one: give one of them")
-    for name in ("updates", "envs", "horizon", "layers", "threads"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name} must be at least 1")
+    for name, (low, high) in LIMITS.items():
+        value = getattr(args, name)
+        if value < low:
+            p.error(f"--{name} must be at least {low}, got {value}")
+        if value > high:
+            p.error(f"--{name} must be at most {high}, got {value}")
     if args.policy == "attention" and args.layers != Args.layers:
         p.error("--layers sets the transformer's encoder layers; the attention baseline has none to set")
     if args.resume:  # what the config file sets counts as given, as its flags would
@@ -255,7 +279,38 @@ def parse_args(argv=None) -> Args:
         if args.case not in SUPPORTED_CASES:
             p.error(f"--backend fast simulates the training sector only, not case {args.case!r}: train cases a, b "
                     "and c with --backend bluesky")
+    needed, available = memory_needed_bytes(args), available_memory_bytes()
+    if available is not None and needed > available:
+        p.error(f"--envs {args.envs} x --horizon {args.horizon} needs up to {needed / 1e9:.1f} GB ({args.backend} "
+                f"backend, {airspace.MAX_AIRCRAFT[args.case]} aircraft per env at most), but {available / 1e9:.1f} "
+                "GB is available: lower --envs or --horizon")
     return args
+
+
+def memory_needed_bytes(args: Args) -> int:
+    """An upper bound of the memory a run takes: its rollout with every environment at its most aircraft, its
+    environments, and the model with gradients and Adam's two moments."""
+    n = airspace.MAX_AIRCRAFT[args.case]
+    row_bytes = 2 * (n - 1) * (4 * INTRUDER_DIM + 1) + ROW_FIXED_BYTES
+    rollout = args.envs * args.horizon * n * row_bytes
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        parameters = sum(t.numel() for t in make_policy(args.policy_cfg()).parameters())
+    return BASE_BYTES + rollout + args.envs * ENV_BYTES[args.backend] + 4 * 4 * parameters
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the kernel says a new allocation can get without swapping (MemAvailable); None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return None
 
 
 def _explicit(parser: argparse.ArgumentParser, argv) -> set[str]:

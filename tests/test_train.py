@@ -158,6 +158,50 @@ def test_bad_arguments_exit_2(tmp_path):
     assert res.returncode == 2 and "--alpha-conflict must be a finite number >= 0" in res.stderr
 
 
+@pytest.mark.parametrize("argv, said", [
+    (["--seed", "-1"], "--seed must be at least 0"),  # was a traceback from numpy's SeedSequence
+    (["--seed", str(2**32)], "--seed must be at most 4294967295"),
+    (["--threads", "100000"], "--threads must be at most 256"),  # was a segfault
+    (["--envs", "1000000"], "--envs must be at most 1024"),  # was 7 GB in 40 s and no output
+    (["--layers", "99"], "--layers must be at most 3"),  # was a 78 MB model
+    (["--horizon", "100000"], "--horizon must be at most 86400"),
+    (["--updates", "10000000"], "--updates must be at most 1000000"),
+])
+def test_flags_out_of_their_range_are_refused_in_one_line(argv, said, capsys):
+    from marl_sa.train import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--backend", "fast", *argv])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and said in err and "Traceback" not in err
+
+
+def test_help_states_the_ranges(capsys):
+    from marl_sa.train import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for said in ("encoder layers, 1 to 3", "PPO updates, 1 to 1000000", "parallel environments, 1 to 1024",
+                 "1 to 86400", "0 to 4294967295", "torch threads, 1 to 256", "memory available"):
+        assert said in text, said
+
+
+def test_a_run_that_cannot_fit_in_memory_is_refused_before_it_starts(monkeypatch, capsys):
+    from marl_sa import train
+
+    assert train.available_memory_bytes() > 0
+    with pytest.raises(SystemExit) as exc:  # within every flag's range, but terabytes of rollout
+        train.parse_args(["--backend", "fast", "--envs", "1024", "--horizon", "86400"])
+    assert exc.value.code == 2 and "lower --envs or --horizon" in capsys.readouterr().err
+    monkeypatch.setattr(train, "available_memory_bytes", lambda: 2_000_000_000)
+    with pytest.raises(SystemExit) as exc:
+        train.parse_args(["--backend", "fast", "--envs", "64", "--horizon", "4096"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--envs 64 x --horizon 4096 needs up to" in err and "2.0 GB is available" in err
+    assert train.parse_args(["--backend", "fast", "--envs", "1", "--horizon", "4096"]).envs == 1  # what fits
+
+
 def _step(keys, terminated, truncated, values, rewards, final=None):
     n = len(keys)
 
