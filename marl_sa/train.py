@@ -4,17 +4,20 @@ Each update: collect ``horizon`` simulated seconds from each of ``envs`` environ
 batched over every agent of every environment, compute GAE per agent trajectory (terminal aircraft are
 not bootstrapped, aircraft still flying at the end of the rollout are), then ``epochs`` passes of
 clipped PPO over shuffled minibatches. Writes ``config.json``, ``metrics.csv`` (one row per update),
-TensorBoard events, ``checkpoint_last.*`` (every update, atomically: weights, optimiser, RNG) and
-``policy.safetensors`` + ``policy.json`` at the end. ``--resume`` continues from ``checkpoint_last``.
-Ctrl-C or SIGTERM stops the run: the update in progress is dropped, and the policy of the last completed
-update is written as ``policy.*`` (the same weights as ``checkpoint_last``), so a run stopped early is
-evaluated like a finished one and can still be resumed.
+TensorBoard events, ``checkpoint_last.safetensors`` (every update, in one atomic move: weights, optimiser,
+RNG and the metrics rows so far) and ``policy.safetensors`` + ``policy.json`` at the end. ``--resume``
+continues from ``checkpoint_last``, with metrics.csv rewritten to the rows of its updates: a run killed at
+any point resumes with every update's row once. Ctrl-C or SIGTERM stops the run: the update in progress
+is dropped, and the policy of the last completed update is written as ``policy.*`` (the same weights as
+``checkpoint_last``), so a run stopped early is evaluated like a finished one and can still be resumed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import json
 import math
 import os
@@ -537,12 +540,14 @@ def train(args: Args) -> Path:
     generator = torch.Generator().manual_seed(args.seed)
     vnorm = ValueNormalizer() if args.ppo.value_norm else None
     start = 0
+    log = None  # the metrics.csv lines committed with the checkpoint
     if args.resume:
         if not ckpt.with_suffix(".safetensors").exists():
             raise SystemExit(f"--resume: no checkpoint at {ckpt}.safetensors; start without --resume")
         try:
             _check_resumed_args(args, checkpoint.read_training_state(ckpt)[1].get("args") or {}, ckpt)
             _, extra = checkpoint.load_training_state(ckpt, model, optimizer, {"minibatch": generator})
+            log = checkpoint.read_training_log(ckpt)
         except checkpoint.CheckpointError as err:
             raise SystemExit(f"--resume: {err}") from err
         start = int(extra["update"])
@@ -557,15 +562,21 @@ def train(args: Args) -> Path:
     vec = make_vector_env(args, seed=args.seed * 100_003 + start)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(dict(args.to_dict(), policy_config=pcfg.to_dict()), indent=2))
-        rows = []
-        if args.resume and metrics_path.exists():  # keep only the updates the checkpoint has
-            with open(metrics_path) as f:
-                rows = [r for r in csv.DictReader(f) if int(r["update"]) <= start]
-        with open(metrics_path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-            w.writeheader()
-            w.writerows(rows)
+        # What writes killed before this run left behind is no one's now (the checkpoint's own pair header is
+        # save_training_state's to clear).
+        checkpoint.discard_interrupted_writes(ckpt.with_suffix(".safetensors"), metrics_path, out / "config.json",
+                                              *checkpoint.checkpoint_paths(out / "policy"))
+        config = json.dumps(dict(args.to_dict(), policy_config=pcfg.to_dict()), indent=2)
+        checkpoint.atomic_write(out / "config.json", config.encode())
+        if args.resume and log is None and metrics_path.exists():  # a checkpoint of an older marl-sa, without its log
+            log = metrics_path.read_text().splitlines(keepends=True)
+        rows = _rows_of_updates(log or [], start)
+        lost = sorted(set(range(1, start + 1)) - {int(r["update"]) for r in rows})
+        if lost:
+            print(f"warning: {metrics_path} has no rows for updates {_ranges(lost)} of the {start} in {ckpt}: an "
+                  "older marl-sa lost them; the others are kept", file=sys.stderr)
+        log = [_metrics_line(None), *map(_metrics_line, rows)]
+        checkpoint.atomic_write(metrics_path, "".join(log).encode())
     except BaseException:
         vec.close()
         raise
@@ -575,7 +586,8 @@ def train(args: Args) -> Path:
 
     writer = SummaryWriter(str(out / "tb"))
     done = start
-    previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)
+    stop = _Stop()
+    previous_handlers = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         batch = vec.reset()
         bar = tqdm(range(start, args.updates), initial=start, total=args.updates, unit="update",
@@ -606,27 +618,33 @@ def train(args: Args) -> Path:
                        rollout_s=t1 - t0, update_s=t2 - t1, lr=lr, **stats,
                        **{k: loss_stats[k] for k in ("entropy", "policy_loss", "value_loss", "approx_kl",
                                                       "clip_fraction", "explained_variance", "grad_norm")})
+            line = _metrics_line({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
             extra = dict(update=update + 1, args=args.to_dict())
             if vnorm is not None:
                 extra["value_norm"] = vnorm.to_dict()
-            checkpoint.save_training_state(ckpt, model, optimizer, pcfg, extra, {"minibatch": generator})
-            with open(metrics_path, "a", newline="") as f:
-                csv.DictWriter(f, fieldnames=METRIC_COLUMNS).writerow(
-                    {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+            with stop.held():  # a Ctrl-C or SIGTERM here would leave metrics.csv a row behind the checkpoint
+                # The update's commit point: its weights, optimiser, RNG states and metrics row move into place
+                # in one file. metrics.csv follows it: a kill before the append below leaves the row to --resume.
+                checkpoint.save_training_state(ckpt, model, optimizer, pcfg, extra, {"minibatch": generator},
+                                               log=[*log, line])
+                log.append(line)
+                done = update + 1
+                with open(metrics_path, "a", newline="") as f:
+                    f.write(line)
             for k, v in row.items():
                 if k != "update":
                     writer.add_scalar(k, v, update + 1)
             writer.flush()
             bar.set_postfix(ret=f"{row['lambda_return']:.1f}", ent=f"{row['entropy']:.2f}",
                             nmac=row["nmacs"], sps=f"{row['env_steps_per_s']:.0f}")
-            done = update + 1
     except KeyboardInterrupt:
         if done == 0:
             raise
         print(f"\nstopped during update {done + 1}: it is dropped; {out}/policy.* holds update {done} "
               f"(resume with --resume)", file=sys.stderr)
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
         vec.close()
         writer.close()
     if done < args.updates:  # stopped early: the weights in memory may be half an update on
@@ -646,6 +664,44 @@ def _init_weights(model, path: str) -> None:
         raise SystemExit(f"--init-from: {path} is a {cfg.to_dict()} policy; this run builds {model.cfg.to_dict()}: "
                          "give --policy and --layers of the saved policy")
     model.load_state_dict(source.state_dict())
+
+
+def _metrics_line(values: dict | None) -> str:
+    """One line of metrics.csv: the row `values`, or the header for None."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, restval="", extrasaction="ignore")
+    if values is None:
+        w.writeheader()
+    else:
+        w.writerow(values)
+    return buf.getvalue()
+
+
+def _rows_of_updates(lines: list[str], last: int) -> list[dict]:
+    """The rows of updates 1 to `last` in metrics.csv `lines` (header first), in order, each once; a line cut
+    short (by a kill in its write) is no row."""
+    rows: dict[int, dict] = {}
+    for r in csv.DictReader(io.StringIO("".join(lines))):
+        if None in r.values():
+            continue
+        try:
+            update = int(r["update"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if 1 <= update <= last:
+            rows.setdefault(update, r)
+    return [rows[u] for u in sorted(rows)]
+
+
+def _ranges(numbers: list[int]) -> str:
+    """Sorted integers as "3, 7-9"."""
+    spans = []
+    for n in numbers:
+        if spans and n == spans[-1][1] + 1:
+            spans[-1][1] = n
+        else:
+            spans.append([n, n])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in spans)
 
 
 def _has_rows(csv_path: Path) -> bool:
@@ -674,8 +730,29 @@ def _check_resumed_args(args: Args, saved: dict, ckpt: Path) -> None:
                          "the run's own values, or start a new run in another --out")
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+class _Stop:
+    """The handler of Ctrl-C and SIGTERM: a KeyboardInterrupt, held back while an update commits."""
+
+    def __init__(self):
+        self.holding = False
+        self.pending: int | None = None
+
+    def __call__(self, signum, frame):
+        if self.holding:
+            self.pending = signum
+        else:
+            raise KeyboardInterrupt(f"signal {signum}")
+
+    @contextlib.contextmanager
+    def held(self):
+        self.holding = True
+        try:
+            yield
+        finally:
+            self.holding = False
+        if self.pending is not None:
+            signum, self.pending = self.pending, None
+            raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv=None) -> int:

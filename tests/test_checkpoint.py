@@ -13,6 +13,8 @@ from marl_sa.checkpoint import (
     load_policy,
     load_training_state,
     main,
+    read_training_log,
+    read_training_state,
     save_policy,
     save_training_state,
 )
@@ -282,3 +284,124 @@ def test_export_never_writes_over_a_training_state(tmp_path, capsys):
     (tmp_path / "afile").write_text("")
     assert main(["export", str(tmp_path / "state"), str(tmp_path / "afile" / "policy")]) == 2
     assert "cannot write" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------- one commit point
+
+
+def test_a_training_state_is_one_file_that_carries_its_header_and_log(tmp_path, capsys):
+    cfg = PolicyConfig(**SMALL)
+    model = make_policy(cfg)
+    log = ["update,lr\r\n", "1,0.0003\r\n"]
+    path = save_training_state(tmp_path / "state", model, make_optimizer(model, PPOConfig()), cfg, {"update": 1},
+                               log=log)
+    assert path == tmp_path / "state.safetensors"
+    assert [p.name for p in tmp_path.iterdir()] == ["state.safetensors"]  # one file: one move commits it all
+    assert read_training_log(tmp_path / "state") == log
+    assert read_training_state(tmp_path / "state")[1] == {"update": 1}
+    assert main(["show", str(tmp_path / "state")]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["format"] == "marl-sa-training-state" and shown["extra"] == {"update": 1} and shown["log"] == "2 lines"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF  # one flipped bit in the last tensor: still parses
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="damaged: its tensors do not match the SHA-256"):
+        read_training_state(tmp_path / "state")
+
+
+class Killed(BaseException):
+    """Stands for a kill: nothing after it in the save runs (only its cleanup of a temporary file)."""
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_save_stopped_at_any_file_operation_leaves_the_old_state_or_the_new(tmp_path, monkeypatch, when):
+    """The issue's unresumable run: a save stopped between moving its tensors and its header left a pair
+    whose hashes differ. Stopped at any open, sync, move or unlink, a save now leaves one state or the other."""
+    import io
+    import os
+
+    cfg = PolicyConfig(**SMALL)
+    torch.manual_seed(0)
+    models = {u: make_policy(cfg) for u in (1, 2)}  # other weights in each save: a mix would show
+    optimizers = {u: make_optimizer(m, PPOConfig()) for u, m in models.items()}
+    path = tmp_path / "state"
+    n = 0
+    while True:
+        n += 1
+        save_training_state(path, models[1], optimizers[1], cfg, {"update": 1}, log=["a\n"])
+        calls = [0]
+        for module, name in ((os, "open"), (os, "replace"), (os, "fsync"), (os, "unlink"), (io, "open")):
+            monkeypatch.setattr(module, name, _stopped_at(getattr(module, name), calls, n, when))
+        try:
+            save_training_state(path, models[2], optimizers[2], cfg, {"update": 2}, log=["a\n", "b\n"])
+            finished = True
+        except Killed:
+            finished = False
+        finally:
+            monkeypatch.undo()
+        loaded = make_policy(cfg)
+        _, extra = load_training_state(path, loaded, make_optimizer(loaded, PPOConfig()))
+        assert extra["update"] == 2 if finished else extra["update"] in (1, 2), n
+        for a, b in zip(loaded.parameters(), models[extra["update"]].parameters(), strict=True):
+            assert torch.equal(a, b), n
+        assert read_training_log(path) == ["a\n", "b\n"][:extra["update"]]
+        if finished:
+            break
+    assert n > 3  # it did stop the save at its opens, syncs and moves
+
+
+def _stopped_at(real, calls: list, n: int, when: str):
+    """`real`, raising Killed before or after the n-th call counted in `calls` (shared by every op)."""
+
+    def stopped(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == n and when == "before":
+            raise Killed
+        result = real(*args, **kwargs)
+        if calls[0] == n:
+            raise Killed
+        return result
+
+    return stopped
+
+
+def _legacy_pair(state_file):
+    """Write the training state in `state_file` as the two files an older marl-sa wrote: (tensors, header)."""
+    from hashlib import sha256
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    from safetensors.torch import save as save_tensors
+
+    with safe_open(state_file, "pt") as f:
+        header = json.loads(f.metadata()["header"])
+    data = save_tensors(load_file(state_file), metadata={"format": "marl-sa-training-state"})
+    header["weights_sha256"] = sha256(data).hexdigest()
+    return data, json.dumps(header)
+
+
+def test_a_pair_saved_by_an_older_marl_sa_loads_even_when_killed_between_its_moves(tmp_path):
+    cfg = PolicyConfig(**SMALL)
+    model = make_policy(cfg)
+    optimizer = make_optimizer(model, PPOConfig())
+    for update in (1, 2):
+        train_a_little(model, optimizer, torch.Generator().manual_seed(update))
+        save_training_state(tmp_path / f"u{update}", model, optimizer, cfg, {"update": update})
+    (old_tensors, old_header), (new_tensors, new_header) = (_legacy_pair(tmp_path / f"u{u}.safetensors")
+                                                            for u in (1, 2))
+    weights, header = checkpoint_paths(tmp_path / "state")
+    weights.write_bytes(old_tensors)
+    header.write_text(old_header)
+    assert read_training_state(tmp_path / "state")[1]["update"] == 1
+    # The older save's kill: the new tensors moved into place, the new header still in its temporary file.
+    weights.write_bytes(new_tensors)
+    with pytest.raises(CheckpointError, match="SHA-256 differs"):
+        read_training_state(tmp_path / "state")
+    pending = tmp_path / ".state.json.x1y2z3.tmp"
+    pending.write_text(new_header)
+    assert read_training_state(tmp_path / "state")[1]["update"] == 2
+    load_training_state(tmp_path / "state", model, optimizer)
+    # The next save is one file: the pair's header and its leftover are gone with it.
+    save_training_state(tmp_path / "state", model, optimizer, cfg, {"update": 3})
+    assert not header.exists() and not pending.exists()
+    assert read_training_state(tmp_path / "state")[1]["update"] == 3

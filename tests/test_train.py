@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from marl_sa.checkpoint import read_training_state
 from marl_sa.ppo import PPOConfig
 from marl_sa.train import Rollout
 
@@ -36,9 +37,9 @@ def test_two_update_smoke_run_writes_every_file(tmp_path):
     # Its environment in a worker; the other runs here put it in the trainer's process (auto, with 1 env).
     res = _train(out, "--updates", "2", "--seed", "3", "--env-in-process", "no")
     assert res.returncode == 0, res.stderr[-3000:]
-    for name in ("config.json", "metrics.csv", "checkpoint_last.safetensors", "checkpoint_last.json",
-                 "policy.safetensors", "policy.json"):
+    for name in ("config.json", "metrics.csv", "checkpoint_last.safetensors", "policy.safetensors", "policy.json"):
         assert (out / name).is_file(), name
+    assert not (out / "checkpoint_last.json").exists()  # the training state is one file: one move commits it
     assert list((out / "tb").glob("events.out.tfevents.*")), "no TensorBoard event file"
     rows = _rows(out / "metrics.csv")
     assert [int(r["update"]) for r in rows] == [1, 2]
@@ -69,7 +70,7 @@ def test_resume_after_sigkill_loses_at_most_the_update_in_progress(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # the trainer (and its BlueSky, in-process with 1 env), mid-update
         proc.wait(10)
-    done = json.loads((out / "checkpoint_last.json").read_text())["extra"]["update"]
+    done = read_training_state(out / "checkpoint_last")[1]["update"]
     assert done >= 2
     res = _train(out, "--updates", str(done + 1), "--seed", "1", "--resume")
     assert res.returncode == 0, res.stderr[-3000:]
@@ -99,7 +100,7 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
     assert "stopped during update" in stderr
     done = len(_rows(out / "metrics.csv"))
     _, _, extra = load_policy(out / "policy")
-    state = json.loads((out / "checkpoint_last.json").read_text())["extra"]
+    state = read_training_state(out / "checkpoint_last")[1]
     assert extra["update"] == state["update"] == done
     from safetensors.torch import load_file
 

@@ -1,0 +1,291 @@
+"""The trainer killed anywhere: at chosen opens and renames of its run folder, at every one of them (slow),
+and at random moments (slow), each kill followed by a resume.
+
+Every trial is a child forked from one zygote process that imported the trainer once: an import costs
+seconds, a tiny fast-backend run a fraction of one. A child may be killed with SIGKILL just before or just
+after its n-th open, rename or unlink of a path in its run folder (the hook counts them), or after a delay.
+What must hold after any kill: the folder resumes (or, where nothing was committed, starts afresh), and the
+finished run has every update's metrics row exactly once, a loadable checkpoint and policy, no temporary
+file and no process left behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from marl_sa.checkpoint import load_policy, read_training_state
+
+REPO = Path(__file__).resolve().parent.parent
+TINY = ("--backend", "fast", "--envs", "1", "--horizon", "8", "--threads", "1", "--seed", "7")
+
+ZYGOTE = r'''
+import builtins, io, json, os, signal, sys, time, traceback
+import torch._dynamo, torch.utils.tensorboard, tqdm  # imported by train() on its way: here once, for every child
+from marl_sa import fastsim, train
+
+
+OPS = {"open": (io, "open"), "os.open": (os, "open"), "replace": (os, "replace"), "rename": (os, "rename"),
+       "unlink": (os, "unlink")}
+
+
+def install_hook(root, kill, log_fd):
+    """Count the opens, renames and unlinks of paths under root (log each); SIGKILL at kill["n"]."""
+    count = 0
+    for name, (module, attr) in OPS.items():
+        real = getattr(module, attr)
+
+        def hooked(*args, _real=real, _name=name, **kwargs):
+            nonlocal count
+            paths = [os.fspath(a) for a in args[:2] if isinstance(a, (str, os.PathLike))]
+            if _name != "replace" and _name != "rename":
+                paths = paths[:1]
+            mode = args[1] if _name == "open" and len(args) > 1 else kwargs.get("mode", "")
+            if not any(p.startswith(root) for p in paths) or not matches(kill, _name, paths, mode):
+                return _real(*args, **kwargs)
+            count += 1
+            os.write(log_fd, (json.dumps([count, _name, [os.path.relpath(p, root) for p in paths],
+                                          str(mode)]) + "\n").encode())
+            if kill.get("n") == count and kill.get("when") == "before":
+                os.kill(os.getpid(), signal.SIGKILL)
+            try:
+                return _real(*args, **kwargs)
+            finally:  # an op that failed (an open of a file not there) is passed too
+                if kill.get("n") == count and kill.get("when") == "after":
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+        setattr(module, attr, hooked)
+        if name == "open":
+            builtins.open = hooked
+
+
+def matches(kill, name, paths, mode):
+    """Whether an op counts for kill: all ops, or those of kill["op"] on a path ending kill["path"]."""
+    if "op" in kill and kill["op"] != name:
+        return False
+    if "path" in kill and not any(p.endswith(kill["path"]) for p in paths):
+        return False
+    return "mode" not in kill or kill["mode"] == mode
+
+
+def child(req):
+    os.setsid()  # its session: whatever it starts can be found by session id after its death
+    fd = os.open(req["stdio"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    if req.get("hook"):
+        install_hook(req["root"], req.get("kill", {}), os.open(req["ops"], os.O_WRONLY | os.O_CREAT | os.O_APPEND))
+    try:
+        rc = train.main(req["argv"])
+    except SystemExit as exc:
+        rc = exc.code
+        if not isinstance(rc, int) and rc is not None:
+            print(rc, file=sys.stderr)
+            rc = 1
+    except BaseException:
+        traceback.print_exc()
+        rc = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc or 0)
+
+
+def session_members(sid):
+    members = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid and fields[0] != "Z":
+                members.append(int(entry))
+    return members
+
+
+def serve():
+    train.memory_needed_bytes(train.Args(backend="fast"))  # its first model (on the meta device) imports more
+    print("READY", flush=True)
+    for line in sys.stdin:
+        req = json.loads(line)
+        pid = os.fork()
+        if pid == 0:
+            child(req)
+        if req.get("kill_after_s") is not None:
+            time.sleep(req["kill_after_s"])
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        _, status = os.waitpid(pid, 0)
+        deadline = time.monotonic() + 20.0
+        while session_members(pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        print(json.dumps({"rc": os.waitstatus_to_exitcode(status), "orphans": session_members(pid)}), flush=True)
+
+
+if __name__ == "__main__":  # a BlueSky run's workers (spawned) import this file again as their main module
+    serve()
+'''
+
+
+class Zygote:
+    """The zygote process and its protocol: one JSON request a line in, one JSON answer a line out."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.trials = 0
+        script = folder / "zygote.py"
+        script.write_text(ZYGOTE)
+        self.proc = subprocess.Popen([sys.executable, str(script)], cwd=REPO, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True,
+                                     env=dict(os.environ, PYTHONPATH=str(REPO), TQDM_DISABLE="1",
+                                              MARL_SA_BLUESKY_DIR=str(folder / "bluesky")))
+        assert self.proc.stdout.readline().strip() == "READY"
+
+    def run(self, out: Path, *flags: str, kill: dict | None = None, kill_after_s: float | None = None) -> dict:
+        """Train into `out` with TINY and `flags`; (rc, stderr, ops, orphans) of the child."""
+        self.trials += 1
+        stdio, ops = self.folder / f"trial{self.trials}.txt", self.folder / f"ops{self.trials}.jsonl"
+        req = dict(argv=[*TINY, "--out", str(out), *flags], stdio=str(stdio), root=str(out), ops=str(ops),
+                   hook=kill is not None, kill=kill or {}, kill_after_s=kill_after_s)
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        answer = json.loads(self.proc.stdout.readline())
+        answer["stderr"] = stdio.read_text() if stdio.exists() else ""
+        answer["ops"] = [json.loads(x) for x in ops.read_text().splitlines()] if ops.exists() else []
+        return answer
+
+    def close(self):
+        self.proc.kill()  # between trials it holds nothing worth a clean exit (which takes torch seconds)
+        self.proc.wait(30)
+
+
+@pytest.fixture(scope="module")
+def zygote(tmp_path_factory):
+    z = Zygote(tmp_path_factory.mktemp("zygote"))
+    yield z
+    z.close()
+
+
+def rows(out: Path) -> list[int]:
+    if not (out / "metrics.csv").exists():
+        return []
+    with open(out / "metrics.csv", newline="") as f:
+        return [int(r["update"]) for r in csv.DictReader(f)]
+
+
+def assert_consistent(out: Path) -> None:
+    """What a kill may leave: no checkpoint and no rows, or a checkpoint of update u with the rows 1..u (the
+    last one possibly still to come from the checkpoint)."""
+    if not (out / "checkpoint_last.safetensors").exists():
+        assert rows(out) == [], rows(out)
+        return
+    u = read_training_state(out / "checkpoint_last")[1]["update"]
+    assert rows(out) in (list(range(1, u + 1)), list(range(1, u))), (u, rows(out))
+
+
+def finish(zygote: Zygote, out: Path, updates: int) -> None:
+    """Resume the run to `updates`, or start it where nothing was committed; both must not be refused."""
+    res = zygote.run(out, "--updates", str(updates), "--resume")
+    if res["rc"] != 0 and "no checkpoint" in res["stderr"]:
+        res = zygote.run(out, "--updates", str(updates))
+    assert res["rc"] == 0 and "Traceback" not in res["stderr"], res["stderr"][-3000:]
+    assert not res["orphans"]
+
+
+def assert_complete(out: Path, updates: int) -> None:
+    assert rows(out) == list(range(1, updates + 1))
+    assert read_training_state(out / "checkpoint_last")[1]["update"] == updates
+    _, _, extra = load_policy(out / "policy")
+    assert extra["update"] == updates
+    state, policy = load_file(out / "checkpoint_last.safetensors"), load_file(out / "policy.safetensors")
+    for k, v in policy.items():
+        assert torch.equal(v, state["model." + k]), k
+    leftovers = [p.name for p in out.iterdir() if p.suffix == ".tmp"]
+    assert not leftovers
+    assert not (out / "checkpoint_last.json").exists()
+
+
+def test_a_kill_between_the_checkpoint_and_its_metrics_row_loses_no_row(zygote, tmp_path):
+    """The issue's rows 1, 2, 4, 5, 6: killed where update 2's row is written, the resumed run has it."""
+    out = tmp_path / "run"
+    res = zygote.run(out, "--updates", "3", kill=dict(op="open", path="metrics.csv", mode="a", n=2, when="before"))
+    assert res["rc"] == -9, res["stderr"][-3000:]
+    assert_consistent(out)
+    finish(zygote, out, 3)
+    assert_complete(out, 3)
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_kill_at_the_move_of_a_checkpoint_leaves_a_run_that_resumes(zygote, tmp_path, when):
+    """Killed just before or after update 2's checkpoint moves into place (the older two-file save: after its
+    tensors moved, before its header did), the folder is update 1's run or update 2's, and resumes."""
+    out = tmp_path / "run"
+    res = zygote.run(out, "--updates", "3",
+                     kill=dict(op="replace", path="checkpoint_last.safetensors", n=2, when=when))
+    assert res["rc"] == -9, res["stderr"][-3000:]
+    assert_consistent(out)
+    assert read_training_state(out / "checkpoint_last")[1]["update"] == (1 if when == "before" else 2)
+    fresh = zygote.run(out, "--updates", "3")  # a forgotten --resume is refused in one line, nothing written
+    assert fresh["rc"] != 0 and "already holds a run" in fresh["stderr"] and "Traceback" not in fresh["stderr"]
+    finish(zygote, out, 3)
+    assert_complete(out, 3)
+
+
+def test_random_kills_in_a_chain_of_resumes_lose_nothing(zygote, tmp_path, kills=3, updates=4, seed=0):
+    """`kills` SIGKILLs at random moments, each followed by a resume that the next kill may hit."""
+    rng = random.Random(seed)
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    zygote.run(tmp_path / "timing", "--updates", str(updates))
+    whole_s = time.monotonic() - t0
+    flags = ("--updates", str(updates))
+    for k in range(kills):
+        resume = ("--resume",) if (out / "checkpoint_last.safetensors").exists() else ()
+        res = zygote.run(out, *flags, *resume, kill_after_s=rng.uniform(0.0, whole_s))
+        assert res["rc"] in (0, -9) and "Traceback" not in res["stderr"], (k, res["stderr"][-3000:])
+        assert not res["orphans"]
+        assert_consistent(out)
+    finish(zygote, out, updates)
+    assert_complete(out, updates)
+
+
+@pytest.mark.slow  # about 2 trials a second: a minute or two
+def test_many_random_kills_lose_nothing(zygote, tmp_path):
+    test_random_kills_in_a_chain_of_resumes_lose_nothing(zygote, tmp_path, kills=25, updates=6, seed=1)
+
+
+@pytest.mark.slow
+def test_a_kill_at_every_open_rename_and_unlink_leaves_a_run_that_resumes(zygote, tmp_path):
+    """A fresh run of 2 updates and a resumed one to 3, each killed before and after each of its file ops."""
+    base = tmp_path / "counted"
+    counted = zygote.run(base, "--updates", "2", kill={})
+    assert counted["rc"] == 0, counted["stderr"][-3000:]
+    resumed = zygote.run(base, "--updates", "3", "--resume", kill={})
+    assert resumed["rc"] == 0, resumed["stderr"][-3000:]
+    ops = {"fresh": counted["ops"], "resume": resumed["ops"]}
+    assert any(op[1] == "replace" for op in ops["fresh"]) and any(op[1] == "open" for op in ops["resume"])
+    for phase, phase_ops in ops.items():
+        for n, name, paths, mode in phase_ops:
+            for when in ("before", "after"):
+                out = tmp_path / f"{phase}-{n}-{when}"
+                if phase == "resume":  # from the folder of a run committed at update 2
+                    finish(zygote, out, 2)
+                res = zygote.run(out, "--updates", "3" if phase == "resume" else "2",
+                                 *(("--resume",) if phase == "resume" else ()), kill=dict(n=n, when=when))
+                what = f"{phase} run killed {when} op {n} ({name} {paths} {mode!r})"
+                assert res["rc"] == -9, (what, res["stderr"][-2000:])
+                assert_consistent(out)
+                finish(zygote, out, 3)
+                assert_complete(out, 3)
