@@ -49,6 +49,7 @@ second (several times slower): the tests hold the batched path to it.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -63,7 +64,7 @@ from marl_sa.sim import Snapshot
 from marl_sa.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
 from marl_sa.vector import Batch, VecStep, WorkerError
 
-SUPPORTED_CASES = ("training",)
+SUPPORTED_CASES = ("training", "a", "b", "c")
 ACTYPE = "EC35"
 
 # BlueSky 1.1.1, bluesky/tools/aero.py: its unit constants (its knot is rounded) and ISA constants.
@@ -81,6 +82,25 @@ EC35_VMIN_MPS = -20.0
 EC35_VMAX_MPS = 71.95
 _SPEED_SPAN_MPS = np.float64(EC35_VMAX_MPS)  # the reward's v_max, as an array scalar like reward()'s
 EC35_AXMAX_MPS2 = 3.5  # perfoap.calc_axmax: axmax_rotor
+
+# BlueSky 1.1.1's autopilot and route defaults that these flights use (traffic/autopilot.py, activewpdata.py,
+# traffic.py): a 25 deg bank for every turn, aero.g0, Traffic.eps (the turn rate's floor on TAS).
+G0_MPS2 = 9.80665
+_BANK_DEG = np.rad2deg(np.radians(25.0))  # calcturn's turnbank = rad2deg(Autopilot.bankdef)
+_G_TAN_BANK = G0_MPS2 * np.tan(np.deg2rad(_BANK_DEG))  # g0 tan(turnphi), turnphi = deg2rad(turnbank)
+_TRAFFIC_EPS_MPS = 0.01
+# bluesky/tools/geo/src_cpp (settings.prefer_compiled, on in the settings.cfg BlueSky writes): qdrdist's WGS-84
+# radius, its metres-to-NM factor, and the autopilot's NM back to metres.
+_WGS84_A_M = 6378137.0
+_WGS84_B_M = 6356752.314245
+_A2, _B2 = _WGS84_A_M * _WGS84_A_M, _WGS84_B_M * _WGS84_B_M
+_A4, _B4 = _A2 * _A2, _B2 * _B2
+_M2NM = 0.0005399568034557236
+BLUESKY_NM_M = 1852.0
+NO_NEXT_QDR = -999.0  # Route.getnextqdr after the last waypoint
+# Waypoints a route may hold after the spawn point (BlueSky's Route.nwp): the training sector has 1, cases a, b
+# and c 2. The route distance left is summed as numpy sums it (sim.route_remaining_m) for up to 9 legs.
+MAX_ROUTE_WAYPOINTS = 2
 
 DT_S = 1.0
 SPAWN_EPS_S = 1e-9  # env.py spawns a flight when spawn_time <= now + 1e-9
@@ -158,7 +178,11 @@ class Kinematics(NamedTuple):
 
 
 def fly_second(lat_deg, lon_deg, hdg_deg, tas_mps, lnav, selspd_mps, route: Leg, atm: Atmosphere) -> Kinematics:
-    """One BlueSky step (Traffic.update at DT 1) of EC35s with LNAV to one waypoint and a selected CAS."""
+    """One BlueSky step (Traffic.update at DT 1) of EC35s with LNAV to one waypoint and a selected CAS.
+
+    The straight one-waypoint route of the training sector: the heading takes the bearing at once and the
+    waypoint is passed when it is behind (`fly_route_second` is the whole rule; on these routes it gives the
+    same bits, tests/test_fastsim.py)."""
     # Autopilot: a waypoint behind (bearing off the leg direction by > 90 deg) switches LNAV off;
     # otherwise the heading is the bearing to it (qdrdist with the waypoint's terms precomputed).
     lat1, dlon = np.radians(lat_deg), route.wplon_rad - np.radians(lon_deg)
@@ -166,21 +190,141 @@ def fly_second(lat_deg, lon_deg, hdg_deg, tas_mps, lnav, selspd_mps, route: Leg,
                                 np.cos(lat1) * route.wp_sinlat - np.sin(lat1) * route.wp_coslat * np.cos(dlon)))
     lnav = lnav & (np.abs((qdr - route.legdir_deg + 180.0) % 360.0 - 180.0) <= 90.0)
     hdg = np.where(lnav, qdr % 360.0 % 360.0, hdg_deg)  # qdr2wp, then Traffic.hdg, each taken % 360
-    # Speed: the selected speed's TAS (a Mach number inside MACH_BAND), the rotorcraft envelope applied to
-    # TAS, a constant acceleration.
+    tas = _airspeed(tas_mps, selspd_mps, atm)
+    return _move(lat_deg, lon_deg, hdg, tas, lnav, atm)
+
+
+def _airspeed(tas_mps, selspd_mps, atm: Atmosphere):
+    """The selected speed's TAS (a Mach number inside MACH_BAND), the rotorcraft envelope applied to TAS, a
+    constant acceleration (Autopilot.update, perfoap.limits, Traffic.update_airspeed)."""
     target = np.where((selspd_mps > MACH_BAND[0]) & (selspd_mps < MACH_BAND[1]), selspd_mps * atm.sound_mps,
                       cas_to_tas(selspd_mps, atm))
     target = np.minimum(np.maximum(target, EC35_VMIN_MPS), EC35_VMAX_MPS)
     delta = target - tas_mps
-    tas = np.where(np.abs(delta) > DT_S * EC35_AXMAX_MPS2, tas_mps + np.copysign(EC35_AXMAX_MPS2 * DT_S, delta),
-                   target)
-    # Ground speed (no wind) and position on BlueSky's sphere (its dt * v / R, with dt = 1 s exactly).
+    return np.where(np.abs(delta) > DT_S * EC35_AXMAX_MPS2, tas_mps + np.copysign(EC35_AXMAX_MPS2 * DT_S, delta),
+                    target)
+
+
+def _move(lat_deg, lon_deg, hdg, tas, lnav, atm: Atmosphere) -> Kinematics:
+    """Ground speed (no wind) and position on BlueSky's sphere (its dt * v / R, with dt = 1 s exactly)."""
     hdg_rad = np.radians(hdg)
     gsn = tas * np.cos(hdg_rad)
     gse = tas * np.sin(hdg_rad)
     lat = lat_deg + np.degrees(gsn / EARTH_RADIUS_M)
     lon = lon_deg + np.degrees(gse / np.cos(np.deg2rad(lat)) / EARTH_RADIUS_M)
     return Kinematics(lat, lon, hdg, tas, tas_to_cas(tas, atm), lnav, gse, gsn)
+
+
+def _degto180(angle_deg):
+    """bluesky.tools.misc.degto180."""
+    return (angle_deg + 180.0) % 360 - 180.0
+
+
+def _rwgs84(sinlat, coslat):
+    sin2, cos2 = sinlat * sinlat, coslat * coslat
+    return np.sqrt((_A4 * cos2 + _B4 * sin2) / (_A2 * cos2 + _B2 * sin2))
+
+
+def qdrdist(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
+    """BlueSky's compiled geo.qdrdist, then the autopilot's NM to m: (bearing deg -180..180, distance m).
+
+    The bearing is `bearing_deg`'s; the distance is a haversine on the WGS-84 radius at the mean latitude (the
+    two radii weighted by latitude where the points lie on both sides of the equator). Arrays (N,)."""
+    lat1, lon1 = np.radians(lat1_deg), np.radians(lon1_deg)
+    lat2, lon2 = np.radians(lat2_deg), np.radians(lon2_deg)
+    sinlat1, coslat1, sinlat2, coslat2 = np.sin(lat1), np.cos(lat1), np.sin(lat2), np.cos(lat2)
+    dlon = lon2 - lon1
+    qdr = np.degrees(np.arctan2(np.sin(dlon) * coslat2, sinlat2 * coslat1 - sinlat1 * coslat2 * np.cos(dlon)))
+    mid = 0.5 * (lat1 + lat2)
+    radius = _rwgs84(np.sin(mid), np.cos(mid))
+    across = lat1 * lat2 < 0.0
+    if across.any():
+        c = across
+        radius = radius.copy()
+        radius[c] = (0.5 * (np.abs(lat1[c]) * (_rwgs84(sinlat1[c], coslat1[c]) + _WGS84_A_M)
+                            + np.abs(lat2[c]) * (_rwgs84(sinlat2[c], coslat2[c]) + _WGS84_A_M))
+                     / (np.abs(lat1[c]) + np.abs(lat2[c])))
+    sindlat2, sindlon2 = np.sin(0.5 * (lat2 - lat1)), np.sin(0.5 * (lon2 - lon1))
+    root = sindlat2 * sindlat2 + coslat1 * coslat2 * sindlon2 * sindlon2
+    dist = 2.0 * radius * np.arctan2(np.sqrt(root), np.sqrt(1.0 - root))
+    return qdr, _M2NM * dist * BLUESKY_NM_M
+
+
+def turn_distance_m(tas_mps, qdr_deg, next_qdr_deg):
+    """ActiveWaypoint.calcturn for a fly-by waypoint without turn settings: the turn starts this far before it.
+
+    Radius tas^2 / (g0 tan 25 deg) at the TAS the aircraft has when the waypoint becomes active; the distance is
+    radius * tan(half the track change from the leg to it to the leg after it)."""
+    radius_m = tas_mps**2 / _G_TAN_BANK
+    return np.abs(radius_m * np.tan(np.radians(0.5 * np.abs(_degto180(qdr_deg % 360.0 - next_qdr_deg % 360.0)))))
+
+
+class Route(NamedTuple):
+    """Flight plans as BlueSky's Route and ActiveWaypoint hold them, one row per aircraft."""
+
+    wplat_deg: np.ndarray  # (N, W) the route's waypoints after the spawn point, as the stack read them
+    wplon_deg: np.ndarray
+    nextqdr_deg: np.ndarray  # (N, W) Route.getnextqdr at each waypoint: bearing to the next, NO_NEXT_QDR at the last
+    n_wp: np.ndarray  # (N,) Route.nwp
+    iactwp: np.ndarray  # (N,) the active waypoint
+    legdir_deg: np.ndarray  # (N,) actwp.curlegdir: bearing to the active waypoint when it became active
+    turndist_m: np.ndarray  # (N,) actwp.turndist
+
+
+def fly_route_second(lat_deg, lon_deg, hdg_deg, tas_mps, lnav, aptrk_deg, selspd_mps, route: Route,
+                     atm: Atmosphere) -> tuple[Kinematics, np.ndarray, Route]:
+    """One BlueSky step of EC35s with LNAV along multi-waypoint routes: (kinematics, autopilot track, route).
+
+    Autopilot.update: the bearing and distance to the active waypoint; ActiveWaypoint.reached (flying away from
+    it within 4 s, or its bearing off the leg direction by > 90 deg, or closer than the turn distance), tested at
+    the position at the start of the step; a reached waypoint that is the last switches LNAV off, another one
+    makes the next active (Autopilot.wppassingcheck: leg direction and turn distance from this position and TAS).
+    The autopilot's track is the bearing to the active waypoint while LNAV is on (it keeps the last one after).
+    Traffic.update_airspeed turns the heading toward it at g0 tan(25 deg) / TAS rad/s, or takes it where less
+    is left."""
+    rows = np.arange(lat_deg.shape[0])
+    iact = route.iactwp
+    qdr, dist_m = qdrdist(lat_deg, lon_deg, route.wplat_deg[rows, iact], route.wplon_deg[rows, iact])
+    flying_away = np.abs(_degto180(hdg_deg % 360.0 - qdr % 360.0)) > 90.0  # Traffic.trk is the heading (no wind)
+    within_4_s = dist_m / np.maximum(0.0001, np.abs(tas_mps)) < 4.0  # Traffic.gs is the TAS (no wind)
+    behind = np.abs(_degto180(qdr - route.legdir_deg)) > 90.0
+    reached = lnav & ((within_4_s & flying_away) | behind | (dist_m < route.turndist_m))
+    last = iact == route.n_wp - 1
+    lnav = lnav & ~(reached & last)
+    switch = np.flatnonzero(reached & ~last)
+    if switch.size:
+        iact, legdir, turndist = iact.copy(), route.legdir_deg.copy(), route.turndist_m.copy()
+        nxt = iact[switch] + 1
+        iact[switch] = nxt
+        q, _ = qdrdist(lat_deg[switch], lon_deg[switch], route.wplat_deg[switch, nxt], route.wplon_deg[switch, nxt])
+        qdr[switch] = legdir[switch] = q
+        after = route.nextqdr_deg[switch, nxt]
+        turndist[switch] = turn_distance_m(tas_mps[switch], q, np.where(after < -900.0, q, after))
+        route = route._replace(iactwp=iact, legdir_deg=legdir, turndist_m=turndist)
+    aptrk = np.where(lnav, qdr % 360.0, aptrk_deg)  # Autopilot.trk = qdr2wp while LNAV is on
+    tas = _airspeed(tas_mps, selspd_mps, atm)
+    turnrate_dps = np.degrees(_G_TAN_BANK / np.maximum(tas, _TRAFFIC_EPS_MPS))
+    want = aptrk % 360.0  # APorASAS.hdg
+    delhdg = (want - hdg_deg + 180) % 360 - 180
+    hdg = np.where(np.abs(delhdg) > np.abs(DT_S * turnrate_dps), hdg_deg + DT_S * turnrate_dps * np.sign(delhdg),
+                   want) % 360.0
+    return _move(lat_deg, lon_deg, hdg, tas, lnav, atm), aptrk, route
+
+
+def route_remaining_m(lat_deg, lon_deg, wplat_deg, wplon_deg, iactwp, n_wp):
+    """sim.route_remaining_m: from the aircraft through the waypoints from the active one on, on the local plane
+    at the aircraft, summed as numpy sums them. ``lat_deg`` (...), ``wplat_deg`` (..., W)."""
+    east, north = geo.latlon_to_enu(wplat_deg, wplon_deg, lat_deg[..., None], lon_deg[..., None])
+    first = np.hypot(east[..., 0], north[..., 0])
+    rest = np.zeros_like(first)
+    n_w = wplat_deg.shape[-1]
+    for w in range(1, n_w):
+        # the aircraft to waypoint w (active), or waypoint w-1 to w (after it), or nothing (before it, past the end)
+        leg_m = np.hypot(east[..., w] - east[..., w - 1], north[..., w] - north[..., w - 1])
+        direct_m = np.hypot(east[..., w], north[..., w])
+        first = np.where(iactwp == w, direct_m, first)
+        rest = rest + np.where((w > iactwp) & (w < n_wp), leg_m, 0.0)
+    return first + rest
 
 
 def _stack_float(value: float, fmt: str) -> float:
@@ -199,7 +343,8 @@ class FastVectorEnv:
     """
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
-                 step_timeout_s: float = 300.0, *, reference: bool = False):
+                 step_timeout_s: float = 300.0, *, reference: bool = False,
+                 plans: Iterable[airspace.EpisodePlan] | None = None):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.config = config or EnvConfig()
@@ -228,6 +373,9 @@ class FastVectorEnv:
         self._f_lat0, self._f_lon0, self._f_hdg0, self._f_cas0, self._f_tas0 = (f8() for _ in range(5))
         self._f_wplat, self._f_wplon = f8(), f8()
         self._f_leg = Leg(f8(), f8(), f8(), f8())
+        n_w = MAX_ROUTE_WAYPOINTS
+        self._f_route = (np.zeros((*shape, n_w)), np.zeros((*shape, n_w)), np.full((*shape, n_w), NO_NEXT_QDR))
+        self._f_nwp, self._f_turndist = np.ones(shape, np.int64), f8()
         # The aircraft, per slot s in creation order: BlueSky's row order, which deletes keep.
         self._cs = [""] * (n_envs * n_s)  # callsign of flat slot e * S + s
         self._n_created = np.zeros(n_envs, dtype=np.int64)
@@ -239,8 +387,16 @@ class FastVectorEnv:
         self._pos = np.zeros((n_envs * n_s, 2))
         self._vel = np.zeros((n_envs * n_s, 2))
         self._selspd, self._alt = f8(), f8()
-        self._wplat, self._wplon = f8(), f8()
+        self._wplat, self._wplon = f8(), f8()  # the active waypoint
         self._leg = Leg(f8(), f8(), f8(), f8())
+        # The whole route (multi-waypoint plans): waypoints, next-leg bearings, count, the active one, the turn
+        # distance to it, and the autopilot's track (what the heading turns toward).
+        self._route = (np.zeros((*shape, n_w)), np.zeros((*shape, n_w)), np.full((*shape, n_w), NO_NEXT_QDR))
+        self._nwp, self._iact = np.ones(shape, np.int64), np.zeros(shape, np.int64)
+        self._turndist, self._aptrk = f8(), f8()
+        # Environments whose plan has a route of several waypoints fly fly_route_second; the others fly_second.
+        self._routed = np.zeros(n_envs, bool)
+        self._any_routed = False
         self._desired, self._deadline = f8(), f8(np.inf)
         # Per environment: atmosphere at the flight level, centre, clock, episode.
         self._atm = Atmosphere(*(np.ones((n_envs, 1)) for _ in range(3)))
@@ -272,20 +428,37 @@ class FastVectorEnv:
         self._ticks: list = [None] * n_envs  # the last Tick
         self._ref_snap: list = [None] * n_envs  # the last second's snapshot, and what its tick removed
         self._ref_removed: list[dict] = [{} for _ in range(n_envs)]
+        # The plan queue (plans=): each episode takes the next plan; an environment whose queue ran dry stops.
+        self._queue: Iterator[airspace.EpisodePlan] | None = iter(plans) if plans is not None else None
+        self._queue_taken = 0
+        self._queue_index = np.full(n_envs, -1, dtype=np.int64)
+        self._stopped = np.zeros(n_envs, bool)
+        self._running = self._all
 
     # --- protocol -----------------------------------------------------------------------------------
     def reset(self, init_timeout_s: float = 120.0, plans: list | None = None) -> Batch:
         """Reseed every environment from its worker seed and start a new episode in each.
 
         ``plans`` (one `airspace.EpisodePlan` per environment, or None) replaces the first episode's plan,
-        as ``SeparationEnv.reset(options={"plan": ...})`` does."""
+        as ``SeparationEnv.reset(options={"plan": ...})`` does. With a plan queue (the constructor's ``plans``)
+        the environments take their first plans from it, in order; it is flown once, so reset() once."""
         if plans is not None and len(plans) != self.n_envs:
             raise ValueError(f"expected {self.n_envs} plans, got {len(plans)}")
+        if self._queue is not None:
+            if plans is not None:
+                raise ValueError("this FastVectorEnv flies its plan queue (the constructor's plans=): "
+                                 "reset() takes no plans")
+            if self._queue_taken or self._stopped.any():
+                raise RuntimeError("the plan queue is flown once: reset() a FastVectorEnv with plans= only once")
         self.removals = []
         for k in range(self.n_envs):
             self._rngs[k] = np.random.default_rng(self.seeds[k])
-            self._new_episode(k, plans[k] if plans is not None else None)
-        self._advance(self._all, with_reward=False)
+            if self._queue is None:
+                self._new_episode(k, plans[k] if plans is not None else None)
+            else:
+                self._next_queued(k)
+        if self._running.size:
+            self._advance(self._running, with_reward=False)
         return self._batch()
 
     def step(self, actions: np.ndarray) -> VecStep:
@@ -307,7 +480,8 @@ class FastVectorEnv:
 
         self.removals = []
         self._removed[:] = False
-        self._advance(self._all, with_reward=True)
+        if self._running.size:
+            self._advance(self._running, with_reward=True)
         rewards = self._reward.ravel()[rows]
         terminated = self._removed.ravel()[rows]
         truncate = self._time >= self._limit
@@ -315,17 +489,27 @@ class FastVectorEnv:
         final = self._final(rows[truncated]) if truncated.any() else _empty_batch()
 
         episodes = []
-        done = np.flatnonzero(truncate | ~self._active.any(axis=1))
+        ended = truncate | ~self._active.any(axis=1)
+        done = np.flatnonzero(ended & ~self._stopped if self._queue is not None else ended)
         for k in done.tolist():
             # The time limit takes what still flies out of the sky, without a removal cause.
             self._active[k] = False
             row = self._controllers[k].summary() if self.reference else self._metrics_row(k)
             finished = dict(row, env_seed=self.seeds[k], episode=int(self._episode[k]))
+            if self._queue is not None:
+                plan = self.plans[k]
+                finished.update(case=plan.case, seed=plan.seed, index=plan.index,
+                                queue_index=int(self._queue_index[k]))
             episodes.append(dict(finished, env=k))
             self._episode[k] += 1
-            self._new_episode(k)
+            if self._queue is None:
+                self._new_episode(k)
+            else:
+                self._next_queued(k)
         if done.size:
-            self._advance(done, with_reward=False)
+            restarted = done[~self._stopped[done]]
+            if restarted.size:
+                self._advance(restarted, with_reward=False)
         return VecStep(rewards, terminated, truncated, self._batch(), episodes, final)
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -335,6 +519,16 @@ class FastVectorEnv:
     @property
     def pids(self) -> list[int]:
         return []
+
+    @property
+    def queue_done(self) -> bool:
+        """With a plan queue: every plan's episode has ended (each environment has stopped). False without one."""
+        return self._queue is not None and bool(self._stopped.all())
+
+    @property
+    def queue_taken(self) -> int:
+        """Plans taken from the queue so far (started episodes, the finished ones included)."""
+        return self._queue_taken
 
     def __enter__(self):
         return self
@@ -360,16 +554,31 @@ class FastVectorEnv:
             alt_m=self._alt[k, slots], vel_mps=self._vel[k * self.n_slots + slots],
             heading_deg=self._hdg[k, slots], cas_mps=self._cas[k, slots], tas_mps=self._tas[k, slots],
             vmin_mps=np.full(n, EC35_VMIN_MPS), vmax_mps=np.full(n, EC35_VMAX_MPS), lnav=self._lnav[k, slots],
-            active_wp=np.zeros(n, np.int64), n_wp=np.ones(n, np.int64), conf_pairs=(), los_pairs=(),
+            active_wp=self._iact[k, slots], n_wp=self._nwp[k, slots], conf_pairs=(), los_pairs=(),
             centre_lat_deg=float(self._clat[k, 0]), centre_lon_deg=float(self._clon[k, 0]),
         )
 
     def route_remaining_m(self, k: int, callsign: str) -> float:
-        """`sim.route_remaining_m` for aircraft ``callsign`` of environment k: straight to its waypoint."""
-        s = self._slot_by_cs[k][callsign]
-        return float(_remaining_m(self._wplat[k, s], self._wplon[k, s], self._lat[k, s], self._lon[k, s]))
+        """`sim.route_remaining_m` for aircraft ``callsign`` of environment k: through its waypoints left."""
+        s = [self._slot_by_cs[k][callsign]]
+        return float(route_remaining_m(self._lat[k, s], self._lon[k, s], self._route[0][k, s], self._route[1][k, s],
+                                       self._iact[k, s], self._nwp[k, s])[0])
 
     # --- episodes -----------------------------------------------------------------------------------
+    def _next_queued(self, k: int) -> None:
+        """Environment k starts the queue's next plan, or stops where the queue has run dry: it is no longer
+        stepped and has no batch rows."""
+        plan = next(self._queue, None)
+        if plan is None:
+            self._stopped[k] = True
+            self._active[k] = False
+            self._routed[k] = False
+            self._any_routed = bool(self._routed.any())
+            self._running = np.flatnonzero(~self._stopped)
+            return
+        self._new_episode(k, plan)
+        self._queue_index[k] = self._queue_taken
+        self._queue_taken += 1
     def _new_episode(self, k: int, plan: airspace.EpisodePlan | None = None) -> None:
         """SeparationEnv.reset for environment k: the plan, an empty sky, the clock at 0, fresh metrics."""
         episode_seed = int(self._rngs[k].integers(2**31))
@@ -400,8 +609,10 @@ class FastVectorEnv:
         self._geometry = None
 
     def _load_plan(self, k: int, plan: airspace.EpisodePlan) -> None:
+        check_flyable(plan)
         if len(plan.flights) > self.n_slots:
-            raise ValueError(f"plan has {len(plan.flights)} flights, more than the {self.n_slots} of the case")
+            raise ValueError(f"{_plan_name(plan)} has {len(plan.flights)} flights, more than the {self.n_slots} "
+                             f"of case {self.config.case!r} that this FastVectorEnv holds")
         self.plans[k] = plan
         self._f_exists[k] = self._f_spawned[k] = False
         self._f_spawn_s[k] = np.inf
@@ -411,22 +622,27 @@ class FastVectorEnv:
             arr[k] = value
         self._clat[k], self._clon[k] = plan.centre_lat_deg, plan.centre_lon_deg
         self._alt[k] = alt_m  # one flight level for every flight of a plan
+        rlat, rlon, rnext = (a[k] for a in self._f_route)
+        rlat[:], rlon[:], rnext[:] = 0.0, 0.0, NO_NEXT_QDR
         for f, flight in enumerate(plan.flights):
-            if flight.actype != ACTYPE or len(flight.waypoints_m) != 2:
-                raise ValueError(f"{flight.callsign}: the fast backend flies {ACTYPE} on one straight leg, got "
-                                 f"{flight.actype} with {len(flight.waypoints_m)} waypoints")
             # What airspace.flight_commands hands to BlueSky (env and .scn alike), as BlueSky reads it back.
             wps = flight.waypoints_m
             lat, lon = geo.enu_to_latlon(wps[:, 0], wps[:, 1], plan.centre_lat_deg, plan.centre_lon_deg)
             self._f_lat0[k, f] = _stack_float(lat[0], ".8f")
             self._f_lon0[k, f] = _stack_float(lon[0], ".8f")
-            self._f_wplat[k, f] = _stack_float(lat[1], ".8f")
-            self._f_wplon[k, f] = _stack_float(lon[1], ".8f")
+            n_wp = len(wps) - 1
+            rlat[f, :n_wp] = [_stack_float(x, ".8f") for x in lat[1:]]
+            rlon[f, :n_wp] = [_stack_float(x, ".8f") for x in lon[1:]]
+            self._f_nwp[k, f] = n_wp
+            if n_wp > 1:  # Route.getnextqdr of every waypoint but the last, as ADDWPT computes it
+                rnext[f, :n_wp - 1] = qdrdist(rlat[f, :n_wp - 1], rlon[f, :n_wp - 1], rlat[f, 1:n_wp],
+                                              rlon[f, 1:n_wp])[0]
             self._f_hdg0[k, f] = _stack_float(float(geo.bearing_deg(*(wps[1] - wps[0]))), ".4f")
             self._f_cas0[k, f] = _stack_float(flight.desired_cas_mps / KT_TO_MPS, ".4f") * BLUESKY_KT_MPS
             self._f_spawn_s[k, f] = flight.spawn_time_s
             self._f_xy0[k, f] = wps[0]
             self._f_exists[k, f] = True
+        self._f_wplat[k], self._f_wplon[k] = rlat[:, 0], rlon[:, 0]
         self._f_tas0[k] = cas_to_tas(self._f_cas0[k], atm)
         self._next_due_s[k] = self._f_spawn_s[k].min()
         self._centre = (plan.centre_lat_deg, plan.centre_lon_deg) if (
@@ -434,6 +650,12 @@ class FastVectorEnv:
         for arr, value in zip(self._f_leg, leg(self._f_lat0[k], self._f_lon0[k], self._f_wplat[k],
                                                self._f_wplon[k]), strict=True):
             arr[k] = value
+        # The last ADDWPT's Route.direct to the first waypoint: its turn distance from the TAS at creation.
+        first_leg = self._f_leg.legdir_deg[k]
+        self._f_turndist[k] = turn_distance_m(self._f_tas0[k], first_leg,
+                                              np.where(rnext[:, 0] < -900.0, first_leg, rnext[:, 0]))
+        self._routed[k] = (self._f_nwp[k][self._f_exists[k]] > 1).any()
+        self._any_routed = bool(self._routed.any())
 
     # --- time ---------------------------------------------------------------------------------------
     def _advance(self, envs: np.ndarray, with_reward: bool) -> None:
@@ -504,6 +726,11 @@ class FastVectorEnv:
             self._wplat[k, s], self._wplon[k, s] = self._f_wplat[k, f], self._f_wplon[k, f]
             for dst, src in zip(self._leg, self._f_leg, strict=True):
                 dst[k, s] = src[k, f]
+            for dst, src in zip(self._route, self._f_route, strict=True):
+                dst[k, s] = src[k, f]
+            self._nwp[k, s], self._iact[k, s] = self._f_nwp[k, f], 0
+            self._turndist[k, s] = self._f_turndist[k, f]
+            self._aptrk[k, s] = self._f_hdg0[k, f]  # Autopilot.create: trk = the CRE heading
             self._active[k, s] = self._lnav[k, s] = True
             self._seen[k, s] = self._lnav_seen[k, s] = False
         left = self._f_exists[k] & ~self._f_spawned[k]
@@ -516,6 +743,11 @@ class FastVectorEnv:
         n_s = self.n_slots
         envs = self._all if isinstance(sub, slice) else sub
         flat = (envs[:, None] * n_s + np.arange(n_s))[self._active[envs]]  # env-major
+        if self._any_routed:
+            routed = self._routed[flat // n_s]
+            if routed.any():
+                self._fly_routes(flat[routed])
+                flat = flat[~routed]
         env_of = flat // n_s
         state = (self._lat, self._lon, self._hdg, self._tas, self._lnav, self._selspd)
         out = fly_second(*(a.ravel()[flat] for a in state), Leg(*(a.ravel()[flat] for a in self._leg)),
@@ -524,6 +756,33 @@ class FastVectorEnv:
                             strict=True):
             a.ravel()[flat] = value
         self._vel[flat, 0], self._vel[flat, 1] = out.gse_mps, out.gsn_mps
+
+    def _fly_routes(self, flat: np.ndarray) -> None:
+        """Traffic.update of the aircraft ``flat`` (flat slots) along multi-waypoint routes."""
+        env_of = flat // self.n_slots
+        n_w = MAX_ROUTE_WAYPOINTS
+        iact = self._iact.ravel()[flat]
+        route = Route(*(a.reshape(-1, n_w)[flat] for a in self._route), self._nwp.ravel()[flat], iact,
+                      self._leg.legdir_deg.ravel()[flat], self._turndist.ravel()[flat])
+        state = (self._lat, self._lon, self._hdg, self._tas, self._lnav, self._aptrk, self._selspd)
+        out, aptrk, route = fly_route_second(*(a.ravel()[flat] for a in state), route,
+                                             Atmosphere(*(a.ravel()[env_of] for a in self._atm)))
+        for a, value in zip((self._lat, self._lon, self._hdg, self._tas, self._cas, self._lnav), out[:6],
+                            strict=True):
+            a.ravel()[flat] = value
+        self._aptrk.ravel()[flat] = aptrk
+        self._vel[flat, 0], self._vel[flat, 1] = out.gse_mps, out.gsn_mps
+        moved = np.flatnonzero(route.iactwp != iact)
+        if moved.size:  # the next waypoint is active: its leg direction and turn distance, its terms for qdr
+            f, w = flat[moved], route.iactwp[moved]
+            self._iact.ravel()[f] = w
+            self._turndist.ravel()[f] = route.turndist_m[moved]
+            wplat, wplon = self._route[0].reshape(-1, n_w)[f, w], self._route[1].reshape(-1, n_w)[f, w]
+            self._wplat.ravel()[f], self._wplon.ravel()[f] = wplat, wplon
+            wplat_rad = np.radians(wplat)
+            active = Leg(np.radians(wplon), np.cos(wplat_rad), np.sin(wplat_rad), route.legdir_deg[moved])
+            for a, value in zip(self._leg, active, strict=True):
+                a.ravel()[f] = value
 
     # --- the controller's second, batched -----------------------------------------------------------
     def _tick(self, sub, envs: np.ndarray, with_reward: bool) -> None:
@@ -603,7 +862,11 @@ class FastVectorEnv:
     def _first_seen(self, sub, new: np.ndarray) -> None:
         """The controller's record of an aircraft: desired CAS = CAS now; the deadline from the route left."""
         cas, tas = self._cas[sub], self._tas[sub]
-        length_m = _remaining_m(self._wplat[sub], self._wplon[sub], self._lat[sub], self._lon[sub])
+        if self._any_routed:
+            length_m = route_remaining_m(self._lat[sub], self._lon[sub], self._route[0][sub], self._route[1][sub],
+                                         self._iact[sub], self._nwp[sub])
+        else:  # one waypoint each: route_remaining_m's first leg alone, the same bits
+            length_m = _remaining_m(self._wplat[sub], self._wplon[sub], self._lat[sub], self._lon[sub])
         ratio = np.where(cas > 1.0, tas / np.where(cas > 1.0, cas, 1.0), 1.0)
         deadline = (self._time[sub][:, None] + length_m / np.maximum(cas * ratio, 1.0)
                     + self.config.controller.eta_buffer_s)
@@ -742,10 +1005,31 @@ def _remaining_m(wplat_deg, wplon_deg, lat_deg, lon_deg):
     return np.hypot(east, north)
 
 
+def _plan_name(plan: airspace.EpisodePlan) -> str:
+    return f"plan (case {plan.case!r}, seed {plan.seed}, index {plan.index})"
+
+
+def check_flyable(plan: airspace.EpisodePlan) -> None:
+    """Raise ValueError, naming the flight and why, unless this backend flies ``plan`` as BlueSky does: EC35s,
+    routes of at most MAX_ROUTE_WAYPOINTS waypoints after the spawn point, finite numbers. (The number of flights
+    is the environment's to check: it holds its case's MAX_AIRCRAFT.)"""
+    for f in plan.flights:
+        where = f"{_plan_name(plan)}, flight {f.callsign}"
+        if f.actype != ACTYPE:
+            raise ValueError(f"{where}: aircraft type {f.actype!r}; the fast backend flies the OpenAP {ACTYPE} "
+                             "only (its speed envelope and acceleration): fly this plan on BlueSky")
+        if len(f.waypoints_m) - 1 > MAX_ROUTE_WAYPOINTS:
+            raise ValueError(f"{where}: a route of {len(f.waypoints_m) - 1} waypoints after the spawn point; the "
+                             f"fast backend flies at most {MAX_ROUTE_WAYPOINTS}: fly this plan on BlueSky")
+        if not (np.isfinite(f.waypoints_m).all() and math.isfinite(f.spawn_time_s)
+                and math.isfinite(f.desired_cas_mps)):
+            raise ValueError(f"{where}: a waypoint, spawn time or desired CAS that is not a finite number")
+
+
 def _check_supported(config: EnvConfig) -> None:
     if config.case not in SUPPORTED_CASES:
-        raise ValueError(f"the fast backend simulates the training sector only (case 'training'), not case "
-                         f"{config.case!r}: run cases a, b and c on BlueSky (marl_sa.vector.VectorEnv)")
+        raise ValueError(f"the fast backend simulates cases {', '.join(SUPPORTED_CASES)}, not case "
+                         f"{config.case!r}: run it on BlueSky (marl_sa.vector.VectorEnv)")
     st = config.settings
     if st.dt_s != DT_S:
         raise ValueError(f"the fast backend steps {DT_S:g} s, as the paper's agents act; got settings.dt_s={st.dt_s}")

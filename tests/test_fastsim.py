@@ -31,7 +31,7 @@ from marl_sa.fastsim import FastVectorEnv
 from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 from marl_sa.vector import Batch, WorkerError
 
-CAUSES = ("nmac", "destination", "eta")
+CAUSES = ("nmac", "destination", "eta", "stopped_in_los")
 
 # --- bounds against BlueSky and why they suffice --------------------------------------------------------
 # The fast backend replays BlueSky's own arithmetic (its bearing, ISA conversions, acceleration and sphere
@@ -75,7 +75,7 @@ class Recorder:
     def state(self, snap):
         for i, cs in enumerate(snap.callsigns):
             self.states.append((len(self.steps), snap.time_s, int(cs[2:]), *snap.pos_m[i], *snap.vel_mps[i],
-                                snap.heading_deg[i], snap.cas_mps[i], bool(snap.lnav[i])))
+                                snap.heading_deg[i], snap.cas_mps[i], bool(snap.lnav[i]), int(snap.active_wp[i])))
 
     def features(self, callsigns, ownship, intruders, mask):
         width = 19
@@ -88,27 +88,28 @@ class Recorder:
             self.feats.append((len(self.steps), int(cs[2:]), *row))
 
     def removal(self, t, callsign, cause):
-        self.removals.append((float(t), int(callsign[2:]), ["nmac", "destination", "eta"].index(cause)))
+        causes = ["nmac", "destination", "eta", "stopped_in_los"]
+        self.removals.append((float(t), int(callsign[2:]), causes.index(cause)))
 
     def arrays(self):
         def arr(rows, width):
             return np.array(rows, dtype=np.float64).reshape(-1, width)
-        return dict(steps=np.array(self.steps), rows=arr(self.rows, 5), states=arr(self.states, 10),
+        return dict(steps=np.array(self.steps), rows=arr(self.rows, 5), states=arr(self.states, 11),
                     feats=arr(self.feats, 2 + 2 + 19 * 8), removals=arr(self.removals, 3))
 
 
 def plan_to_json(plan) -> dict:
     return dict(flights=[dict(callsign=f.callsign, spawn_time_s=f.spawn_time_s, waypoints_m=f.waypoints_m.tolist(),
                               desired_cas_mps=f.desired_cas_mps, route_index=f.route_index) for f in plan.flights],
-                routes=[r.tolist() for r in plan.routes])
+                routes=[r.tolist() for r in plan.routes], case=plan.case, seed=plan.seed, index=plan.index)
 
 
 def plan_from_json(d) -> airspace.EpisodePlan:
     flights = tuple(airspace.Flight(callsign=f["callsign"], spawn_time_s=f["spawn_time_s"],
                                     waypoints_m=np.array(f["waypoints_m"]), desired_cas_mps=f["desired_cas_mps"],
                                     route_index=f["route_index"]) for f in d["flights"])
-    return airspace.EpisodePlan(case="training", seed=0, index=0, routes=tuple(np.array(r) for r in d["routes"]),
-                                flights=flights)
+    return airspace.EpisodePlan(case=d["case"], seed=d["seed"], index=d["index"],
+                                routes=tuple(np.array(r) for r in d["routes"]), flights=flights)
 
 
 FLY_ENV = r'''
@@ -116,7 +117,7 @@ from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig, SeparationEnv
 from marl_sa import airspace
 ''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
-config = EnvConfig(controller=ControllerConfig(**ARGS["controller"]))
+config = EnvConfig(case=ARGS["case"], controller=ControllerConfig(**ARGS["controller"]))
 table = np.load(ARGS["table"])
 env = SeparationEnv(config, seed=ARGS["worker_seed"], workdir=ARGS["workdir"])
 rec = Recorder()
@@ -147,9 +148,9 @@ emit(episode=episode, wall_s=time.perf_counter() - t_wall)
 '''
 
 
-def fly_fast(worker_seed_of, seed, controller, plan, table, max_steps):
+def fly_fast(worker_seed_of, seed, controller, plan, table, max_steps, case="training"):
     """The fast side of FLY_ENV: FastVectorEnv(1, seed), whose worker seed is the BlueSky env's."""
-    env = FastVectorEnv(1, seed, EnvConfig(controller=ControllerConfig(**controller)))
+    env = FastVectorEnv(1, seed, EnvConfig(case=case, controller=ControllerConfig(**controller)))
     assert env.seeds[0] == worker_seed_of
     rec = Recorder()
     batch = env.reset(plans=[plan] if plan is not None else None)
@@ -190,23 +191,26 @@ def first_seen(states) -> dict[int, float]:
     return seen
 
 
-def compare_with_bluesky(run_bluesky, tmp_path, seed, controller, plan=None, table=None, max_steps=4000):
-    """Fly worker 0 of ``seed`` (or ``plan``) with the advisories ``table`` on both sides; assert the bounds."""
+def compare_with_bluesky(run_bluesky, tmp_path, seed, controller, plan=None, table=None, max_steps=4000,
+                         case="training"):
+    """Fly worker 0 of ``seed`` (or ``plan``) of ``case`` with the advisories ``table`` on both sides; assert the
+    bounds."""
     worker_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
     table = action_table(3, 20000) if table is None else table
     np.save(tmp_path / "table.npy", table)
     bs = run_bluesky(FLY_ENV, plugins=(), timeout_s=900, worker_seed=worker_seed, controller=controller,
                      plan=plan_to_json(plan) if plan is not None else None, table=str(tmp_path / "table.npy"),
-                     max_steps=max_steps)
+                     max_steps=max_steps, case=case)
     ref = dict(np.load(tmp_path / "bluesky.npz"))
-    fast, episode, fast_plan = fly_fast(worker_seed, seed, controller, plan, table, max_steps)
+    fast, episode, fast_plan = fly_fast(worker_seed, seed, controller, plan, table, max_steps, case)
 
     assert np.array_equal(fast["steps"], ref["steps"]), "the same seconds acted on"
     for key in ("rows", "states", "feats"):
         assert fast[key].shape == ref[key].shape, key
     rows, states, feats = fast["rows"], fast["states"], fast["feats"]
     assert np.array_equal(rows[:, [0, 1, 3, 4]], ref["rows"][:, [0, 1, 3, 4]]), "acting rows, terminated, truncated"
-    assert np.array_equal(states[:, [0, 1, 2, 9]], ref["states"][:, [0, 1, 2, 9]]), "aircraft, seconds and LNAV"
+    assert np.array_equal(states[:, [0, 1, 2, 9, 10]], ref["states"][:, [0, 1, 2, 9, 10]]), \
+        "aircraft, seconds, LNAV and the active waypoint"
     assert np.array_equal(feats[:, :2], ref["feats"][:, :2])
     d_pos = np.hypot(*(states[:, 3:5] - ref["states"][:, 3:5]).T)
     d_cas = np.abs(states[:, 8] - ref["states"][:, 8])
@@ -272,6 +276,24 @@ def test_random_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, seed, eta_buf
     assert len(out["fast"]["steps"]) >= 1000 and (out["fast"]["states"][:, 1] == 1000.0).any()
     assert len(set(out["fast"]["states"][:, 2])) >= 3, "a plan with traffic"
     assert out["causes"], "aircraft left the sky"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, seed, controller", [
+    ("a", 0, {}),
+    ("b", 0, {}),
+    ("c", 1, dict(remove_stopped_in_los=True)),
+])
+def test_case_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, case, seed, controller):
+    """A random episode of each evaluation case (the worker seed's first plan, as SeparationEnv draws it) with
+    random advisories: every aircraft's route flown through its waypoint, fly-by turns and all."""
+    out = compare_with_bluesky(run_bluesky, tmp_path, seed, controller, max_steps=9000, case=case)
+    states = out["fast"]["states"]
+    assert out["plan"].case == case and out["episode"] is not None, "a whole episode"
+    switched = {int(c) for c in states[states[:, 10] == 1, 2]}
+    assert len(switched) >= 3, "aircraft past their first waypoint"
+    assert {"destination", "eta"} <= set(out["causes"])
+    assert ("nmac" if case != "c" else "stopped_in_los") in out["causes"]
 
 
 @pytest.mark.slow
@@ -472,9 +494,27 @@ def test_interface_shapes_and_masks():
         env.step(np.full(len(batch.callsigns), HOLD))
 
 
-def test_other_cases_and_settings_are_refused():
-    with pytest.raises(ValueError, match="training sector only"):
-        FastVectorEnv(1, 0, EnvConfig(case="c"))
+def straight(cs="AC000", actype=fastsim.ACTYPE, wps=((-20, 0), (0, 0), (20, 0))):
+    return airspace.Flight(cs, 0.0, np.array(wps, float) * NM_TO_M, 100 * KT_TO_MPS, actype=actype)
+
+
+def test_unflyable_plans_and_other_settings_are_refused():
+    """What the fast backend cannot fly as BlueSky does is refused, naming the flight and why, never approximated."""
+    assert set(fastsim.SUPPORTED_CASES) == set(airspace.CASES)
+    env = FastVectorEnv(1, 0, EnvConfig(case="a"))
+    for flight, why in [(straight(actype="B744"), "aircraft type 'B744'"),
+                        (straight(wps=((-20, 0), (-5, 1), (0, 0), (20, 0))), "a route of 3 waypoints")]:
+        plan = airspace.EpisodePlan("a", 4, 7, (flight.waypoints_m,), (straight("AC001"), flight))
+        with pytest.raises(ValueError, match=rf"case 'a', seed 4, index 7\), flight AC000: {why}"):
+            env.reset(plans=[plan])
+        with pytest.raises(ValueError, match="flight AC000"):
+            fastsim.check_flyable(plan)
+        queued = FastVectorEnv(1, 0, EnvConfig(case="a", max_episode_s=30.0),
+                               plans=[airspace.plan_episode("a", 0, 0), plan])
+        batch = queued.reset()
+        with pytest.raises(ValueError, match="flight AC000"):  # at its turn in the queue
+            for _ in range(100):
+                batch = queued.step(np.full(len(batch.callsigns), HOLD)).batch
     from marl_sa.sim import SimSettings
     with pytest.raises(ValueError, match="resolution"):
         FastVectorEnv(1, 0, EnvConfig(settings=SimSettings(reso="MVP")))
