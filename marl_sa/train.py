@@ -10,6 +10,7 @@ continues from ``checkpoint_last``, with metrics.csv rewritten to the rows of it
 any point resumes with every update's row once. Ctrl-C or SIGTERM stops the run: the update in progress
 is dropped, and the policy of the last completed update is written as ``policy.*`` (the same weights as
 ``checkpoint_last``), so a run stopped early is evaluated like a finished one and can still be resumed.
+An environment worker that dies stops the run the same way, with exit code 1.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from marl_sa.metrics import ADHERENCE_TOL_MPS, HOVER_CAS_MPS
 from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
+from marl_sa.vector import WorkerError
 
 BACKENDS = ("bluesky", "fast")
 # The reward an aircraft gets in NMAC, and nowhere else: counting it counts NMAC aircraft in the rollout.
@@ -586,6 +588,7 @@ def train(args: Args) -> Path:
 
     writer = SummaryWriter(str(out / "tb"))
     done = start
+    failure = None
     stop = _Stop()
     previous_handlers = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -642,15 +645,23 @@ def train(args: Args) -> Path:
             raise
         print(f"\nstopped during update {done + 1}: it is dropped; {out}/policy.* holds update {done} "
               f"(resume with --resume)", file=sys.stderr)
+    except WorkerError as err:  # a worker killed or failed: the run stops as on Ctrl-C, but as an error
+        failure = err
     finally:
         for signum, handler in previous_handlers.items():
             signal.signal(signum, handler)
         vec.close()
         writer.close()
-    if done < args.updates:  # stopped early: the weights in memory may be half an update on
+    if 0 < done < args.updates:  # stopped early: the weights in memory may be half an update on
         checkpoint.export_policy(ckpt, out / "policy")
-    else:
+    elif done >= args.updates:
         checkpoint.save_policy(out / "policy", model, pcfg, {"update": done, "args": args.to_dict()})
+    if failure is not None:
+        summary, _, worker_traceback = str(failure).partition("\n")
+        if worker_traceback:
+            print(worker_traceback.rstrip(), file=sys.stderr)
+        kept = f"{out}/policy.* holds update {done} (resume with --resume)" if done else "no update was completed"
+        raise SystemExit(f"error: update {done + 1} stopped: {summary.rstrip(':')}; {kept}")
     return out
 
 

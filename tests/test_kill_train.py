@@ -1,5 +1,5 @@
 """The trainer killed anywhere: at chosen opens and renames of its run folder, at every one of them (slow),
-and at random moments (slow), each kill followed by a resume.
+and at random moments (slow), each kill followed by a resume; a dying environment worker.
 
 Every trial is a child forked from one zygote process that imported the trainer once: an import costs
 seconds, a tiny fast-backend run a fraction of one. A child may be killed with SIGKILL just before or just
@@ -33,6 +33,7 @@ ZYGOTE = r'''
 import builtins, io, json, os, signal, sys, time, traceback
 import torch._dynamo, torch.utils.tensorboard, tqdm  # imported by train() on its way: here once, for every child
 from marl_sa import fastsim, train
+from marl_sa.vector import WorkerError
 
 
 OPS = {"open": (io, "open"), "os.open": (os, "open"), "replace": (os, "replace"), "rename": (os, "rename"),
@@ -78,6 +79,25 @@ def matches(kill, name, paths, mode):
     return "mode" not in kill or kill["mode"] == mode
 
 
+class FailingWorker:
+    """A vector env whose worker is reported dead at its n-th step, as VectorEnv reports it."""
+
+    def __init__(self, vec, at_step):
+        self.vec, self.at_step, self.steps = vec, at_step, 0
+
+    def reset(self):
+        return self.vec.reset()
+
+    def step(self, actions):
+        self.steps += 1
+        if self.steps == self.at_step:
+            raise WorkerError("environment worker 0 (pid 4242) was killed by SIGKILL; its episode is lost")
+        return self.vec.step(actions)
+
+    def close(self):
+        self.vec.close()
+
+
 def child(req):
     os.setsid()  # its session: whatever it starts can be found by session id after its death
     fd = os.open(req["stdio"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
@@ -85,6 +105,9 @@ def child(req):
     os.dup2(fd, 2)
     if req.get("hook"):
         install_hook(req["root"], req.get("kill", {}), os.open(req["ops"], os.O_WRONLY | os.O_CREAT | os.O_APPEND))
+    if req.get("worker_dies_at_step"):
+        make = train.make_vector_env
+        train.make_vector_env = lambda args, seed: FailingWorker(make(args, seed), req["worker_dies_at_step"])
     try:
         rc = train.main(req["argv"])
     except SystemExit as exc:
@@ -153,12 +176,14 @@ class Zygote:
                                               MARL_SA_BLUESKY_DIR=str(folder / "bluesky")))
         assert self.proc.stdout.readline().strip() == "READY"
 
-    def run(self, out: Path, *flags: str, kill: dict | None = None, kill_after_s: float | None = None) -> dict:
+    def run(self, out: Path, *flags: str, kill: dict | None = None, kill_after_s: float | None = None,
+            worker_dies_at_step: int | None = None) -> dict:
         """Train into `out` with TINY and `flags`; (rc, stderr, ops, orphans) of the child."""
         self.trials += 1
         stdio, ops = self.folder / f"trial{self.trials}.txt", self.folder / f"ops{self.trials}.jsonl"
         req = dict(argv=[*TINY, "--out", str(out), *flags], stdio=str(stdio), root=str(out), ops=str(ops),
-                   hook=kill is not None, kill=kill or {}, kill_after_s=kill_after_s)
+                   hook=kill is not None, kill=kill or {}, kill_after_s=kill_after_s,
+                   worker_dies_at_step=worker_dies_at_step)
         self.proc.stdin.write(json.dumps(req) + "\n")
         self.proc.stdin.flush()
         answer = json.loads(self.proc.stdout.readline())
@@ -243,6 +268,21 @@ def test_a_kill_at_the_move_of_a_checkpoint_leaves_a_run_that_resumes(zygote, tm
     assert_complete(out, 3)
 
 
+def test_a_dead_worker_stops_the_run_in_one_line_with_the_last_updates_policy(zygote, tmp_path):
+    """VectorEnv's WorkerError in update 3 (steps 17 to 24 at --horizon 8): one line, policy.* of update 2."""
+    out = tmp_path / "run"
+    res = zygote.run(out, "--updates", "5", worker_dies_at_step=20)
+    assert res["rc"] == 1, res["stderr"][-3000:]
+    lines = [ln for ln in res["stderr"].splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in res["stderr"], res["stderr"][-3000:]
+    assert "update 3 stopped: environment worker 0 (pid 4242) was killed by SIGKILL" in lines[0]
+    assert "policy.* holds update 2" in lines[0] and "--resume" in lines[0]
+    _, _, extra = load_policy(out / "policy")
+    assert extra["update"] == 2 and rows(out) == [1, 2]
+    finish(zygote, out, 3)
+    assert_complete(out, 3)
+
+
 def test_random_kills_in_a_chain_of_resumes_lose_nothing(zygote, tmp_path, kills=3, updates=4, seed=0):
     """`kills` SIGKILLs at random moments, each followed by a resume that the next kill may hit."""
     rng = random.Random(seed)
@@ -289,3 +329,19 @@ def test_a_kill_at_every_open_rename_and_unlink_leaves_a_run_that_resumes(zygote
                 assert_consistent(out)
                 finish(zygote, out, 3)
                 assert_complete(out, 3)
+
+
+@pytest.mark.slow  # a BlueSky start in each of four runs: minutes
+def test_killed_bluesky_runs_leave_no_worker_behind_and_resume(zygote, tmp_path):
+    """Two workers per run, killed while they start BlueSky and again later: none outlives its trainer."""
+    out = tmp_path / "run"
+    flags = ("--backend", "bluesky", "--env-in-process", "no", "--envs", "2", "--updates", "3")
+    for kill_after_s in (3.0, 40.0):
+        resume = ("--resume",) if (out / "checkpoint_last.safetensors").exists() else ()
+        res = zygote.run(out, *flags, *resume, kill_after_s=kill_after_s)
+        assert res["rc"] in (0, -9) and "Traceback" not in res["stderr"], res["stderr"][-3000:]
+        assert not res["orphans"], res["orphans"]
+        assert_consistent(out)
+    res = zygote.run(out, *flags, *(("--resume",) if (out / "checkpoint_last.safetensors").exists() else ()))
+    assert res["rc"] == 0 and not res["orphans"], res["stderr"][-3000:]
+    assert_complete(out, 3)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_sa.checkpoint import read_training_state
+from marl_sa.checkpoint import load_policy, read_training_state
 from marl_sa.ppo import PPOConfig
 from marl_sa.train import Rollout
 
@@ -77,6 +77,39 @@ def test_resume_after_sigkill_loses_at_most_the_update_in_progress(tmp_path):
     updates = [int(r["update"]) for r in _rows(out / "metrics.csv")]
     assert updates == list(range(1, done + 2)), updates
     assert (out / "policy.safetensors").is_file()
+
+
+@pytest.mark.slow  # a BlueSky worker's start and two updates: about a minute
+def test_a_killed_worker_stops_the_run_in_one_line_and_writes_the_last_updates_policy(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "marl_sa.train", "--envs", "1", "--horizon", "24", "--updates", "100000",
+           "--env-in-process", "no", "--out", str(out), "--threads", "1", "--seed", "3"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, MARL_SA_BLUESKY_DIR=str(tmp_path / "bluesky")),
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not ((out / "metrics.csv").exists() and len(_rows(out / "metrics.csv")) >= 2):
+            assert time.monotonic() < deadline, "the run wrote no second update in 240 s"
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            time.sleep(0.05)
+        (worker,) = [int(pid) for pid in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+                     if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text()]
+        os.kill(worker, signal.SIGKILL)
+        t0 = time.monotonic()
+        _, stderr = proc.communicate(timeout=60)
+        stopped_s = time.monotonic() - t0
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    assert proc.returncode == 1 and stopped_s < 30.0, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]
+    (line,) = [ln for ln in stderr.splitlines() if ln.startswith("error:")]
+    assert f"environment worker 0 (pid {worker}) was killed by SIGKILL" in line and "--resume" in line
+    _, _, extra = load_policy(out / "policy")
+    state = read_training_state(out / "checkpoint_last")[1]
+    assert extra["update"] == state["update"] == len(_rows(out / "metrics.csv"))
+    assert f"policy.* holds update {extra['update']}" in line
 
 
 def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp_path):
