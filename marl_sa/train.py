@@ -282,8 +282,8 @@ def parse_args(argv=None) -> Args:
         from marl_sa.fastsim import SUPPORTED_CASES
 
         if args.case not in SUPPORTED_CASES:
-            p.error(f"--backend fast simulates the training sector only, not case {args.case!r}: train cases a, b "
-                    "and c with --backend bluesky")
+            p.error(f"--backend fast simulates cases {', '.join(SUPPORTED_CASES)}, not case {args.case!r}: train "
+                    "it with --backend bluesky")
     needed, available = memory_needed_bytes(args), available_memory_bytes()
     if available is not None and needed > available:
         p.error(f"--envs {args.envs} x --horizon {args.horizon} needs up to {needed / 1e9:.1f} GB ({args.backend} "

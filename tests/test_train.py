@@ -310,7 +310,6 @@ def test_checkpoint_written_by_trainer_gives_the_plugins_actions(tmp_path):
 
 @pytest.mark.parametrize("argv, said", [
     (["--case", "zzz"], "--case"),
-    (["--backend", "fast", "--case", "a"], "training sector only"),
     (["--policy", "attention", "--layers", "3"], "attention baseline"),
     (["--clip", "-1"], "clip"),
     (["--lr", "nan"], "lr"),
