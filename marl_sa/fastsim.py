@@ -49,14 +49,14 @@ second (several times slower): the tests hold the batched path to it.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from types import SimpleNamespace
 from typing import NamedTuple
 
 import numpy as np
 
 from marl_sa import airspace, features, geo, metrics
-from marl_sa.controller import Controller
+from marl_sa.controller import HOLD, Controller
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, SPAWN_CLEARANCE_M, EnvConfig, check_plan
 from marl_sa.metrics import HOVER_CAS_MPS
 from marl_sa.reward import reward_of
@@ -75,6 +75,7 @@ _RHO0_KGPM3 = 1.225
 _T_STRAT_K = 216.65
 _R_JPKGK = 287.05287
 _GAMMA = 1.40
+NO_ADVISORY = -1  # step()'s action for "no speed command" (the plugin's policy none)
 MACH_BAND = (0.1, 2.0)  # vcasormach2tas: a speed strictly inside reads as Mach (settings.casmach_threshold)
 
 # OpenAP rotorcraft EC35 as BlueSky's perfoap.py uses it (resources/performance/OpenAP/rotor/aircraft.json).
@@ -344,7 +345,8 @@ class FastVectorEnv:
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
                  step_timeout_s: float = 300.0, *, reference: bool = False,
-                 plans: Iterable[airspace.EpisodePlan] | None = None):
+                 plans: Iterable[airspace.EpisodePlan] | None = None,
+                 limit_s: Callable[[airspace.EpisodePlan], float] | None = None):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.config = config or EnvConfig()
@@ -403,6 +405,7 @@ class FastVectorEnv:
         self._clat, self._clon = np.zeros((n_envs, 1)), np.zeros((n_envs, 1))
         self._time = np.zeros(n_envs)
         self._limit = np.zeros(n_envs)
+        self._limit_of = limit_s
         self._episode = np.zeros(n_envs, dtype=np.int64)
         self._rngs = [np.random.default_rng(sd) for sd in self.seeds]
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
@@ -462,7 +465,10 @@ class FastVectorEnv:
         return self._batch()
 
     def step(self, actions: np.ndarray) -> VecStep:
-        """One simulated second of every environment; ``actions`` [B] (0, 1, 2) for the last batch's rows."""
+        """One simulated second of every environment; ``actions`` [B] (0, 1, 2) for the last batch's rows.
+
+        NO_ADVISORY (-1) issues no speed command for its row: the aircraft keeps its selected speed, as under the
+        plugin's policy ``none``."""
         if self._closed:
             raise WorkerError("the vector environment is closed")
         if self._rows is None:
@@ -471,12 +477,17 @@ class FastVectorEnv:
         actions = np.asarray(actions)
         if actions.shape != rows.shape:
             raise ValueError(f"expected {rows.size} actions (one per batch row), got {actions.shape}")
-        if actions.size and (actions.min() < 0 or actions.max() > 2):
-            raise ValueError("actions must be 0 (decrease), 1 (hold) or 2 (increase)")
-        tick = SimpleNamespace(callsigns=rows, cas_mps=self._cas.ravel()[rows], vmin_mps=EC35_VMIN_MPS,
+        lowest = actions.min() if actions.size else HOLD
+        if lowest < NO_ADVISORY or (actions.size and actions.max() > 2):
+            raise ValueError("actions must be 0 (decrease), 1 (hold) or 2 (increase), or NO_ADVISORY (-1)")
+        advised, acts = rows, actions
+        if lowest == NO_ADVISORY:
+            advise = actions != NO_ADVISORY
+            advised, acts = rows[advise], actions[advise]
+        tick = SimpleNamespace(callsigns=advised, cas_mps=self._cas.ravel()[advised], vmin_mps=EC35_VMIN_MPS,
                                vmax_mps=EC35_VMAX_MPS)
-        targets = self._controllers[0].cas_targets(tick, actions.astype(np.int64, copy=False))
-        self._selspd.ravel()[rows] = outside_mach_band(targets)  # as sim.set_cas_targets writes them
+        targets = self._controllers[0].cas_targets(tick, acts.astype(np.int64, copy=False))
+        self._selspd.ravel()[advised] = outside_mach_band(targets)  # as sim.set_cas_targets writes them
 
         self.removals = []
         self._removed[:] = False
@@ -590,8 +601,11 @@ class FastVectorEnv:
         else:
             plan = airspace.generate(cfg.case, np.random.default_rng(episode_seed), seed=episode_seed)
         self._load_plan(k, plan)
-        self._limit[k] = (cfg.max_episode_s if cfg.max_episode_s is not None
-                          else airspace.expected_duration_s(plan) + cfg.controller.eta_buffer_s + 3600.0)
+        if self._limit_of is not None:
+            self._limit[k] = float(self._limit_of(plan))
+        else:
+            self._limit[k] = (cfg.max_episode_s if cfg.max_episode_s is not None
+                              else airspace.expected_duration_s(plan) + cfg.controller.eta_buffer_s + 3600.0)
         self._time[k] = 0.0
         self._n_created[k] = 0
         for flags in (self._active, self._lnav, self._seen, self._lnav_seen):

@@ -268,6 +268,41 @@ def crossing_table(horizon_s: int = 20000) -> np.ndarray:
     return table
 
 
+def turns_plan() -> airspace.EpisodePlan:
+    """Case (c) routes through the corners of BlueSky's fly-by logic (waypoints in NM, CAS in kt)."""
+    spec = [
+        (5.0, [[-25, 10], [0, 10], [-24, 12]], 110),  # AC000: a 175 deg turn back, its turn begins 17.6 km early
+        (5.0, [[25, -20], [24.95, -20], [0, -10]], 100),  # AC001: 93 m to its turn: the next waypoint in step one
+        (30.0, [[-10, -25], [-10, -5], [-10.3, -5.1]], 120),  # AC002: its destination 0.3 NM past a 160 deg turn
+        (60.0, [[20, 20], [5, 5], [5, 25]], 90),  # AC003: a 135 deg turn, slowed to a hover in it, then on
+        (80.0, [[-20, -20], [0, 0], [20, -20]], 60),  # AC004: 90 deg at 60 kt, then up to 135 kt in the turn
+        (100.0, [[0, 28], [0.5, 0], [0, -28]], 70),  # AC005: nearly straight, slowed: removed at its deadline
+        (120.0, [[28, 5], [-5, 3], [10, -25]], 100),  # AC006: a 120 deg turn under random advisories
+    ]
+    flights = tuple(airspace.Flight(airspace.callsign(k), t, np.array(wps, float) * NM_TO_M, cas * KT_TO_MPS,
+                                    route_index=k) for k, (t, wps, cas) in enumerate(spec))
+    return airspace.EpisodePlan("c", 0, 0, tuple(f.waypoints_m for f in flights), flights)
+
+
+def turns_table(horizon_s: int = 20000) -> np.ndarray:
+    table = np.full((20, horizon_s), HOLD)
+    table[3, 860:880] = DECREASE  # 90 kt to a hover just after its waypoint switch (868 s)
+    table[3, 950:975] = INCREASE
+    table[4, 1735:1750] = INCREASE  # from 60 kt, as its turn starts (1735 s)
+    table[5, 300:306] = DECREASE  # 70 to 40 kt: late
+    table[6] = action_table(11, horizon_s, 1)[0]
+    return table
+
+
+TURNS_CONTROLLER = dict(eta_buffer_s=60.0, remove_stopped_in_los=True)
+# What BlueSky 1.1.1 did with turns_plan() and turns_table() (test_constructed_turns_fly_as_in_bluesky measures
+# them): the second each aircraft's second waypoint became active, and its removals.
+TURNS_SWITCH_S = {0: 503.0, 1: 6.0, 2: 599.0, 3: 868.0, 4: 1735.0, 5: 2415.0}
+TURNS_REMOVALS = {0: (1009.0, "destination"), 1: (955.0, "destination"), 2: (618.0, "destination"),
+                  3: (1514.0, "destination"), 4: (2480.0, "destination"), 5: (2978.0, "eta"),
+                  6: (1854.0, "stopped_in_los")}
+
+
 # --- against BlueSky (slow) ------------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("seed, eta_buffer_s", [(10, 1200.0), (24, 120.0)])
@@ -294,6 +329,18 @@ def test_case_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, case, seed, con
     assert len(switched) >= 3, "aircraft past their first waypoint"
     assert {"destination", "eta"} <= set(out["causes"])
     assert ("nmac" if case != "c" else "stopped_in_los") in out["causes"]
+
+
+@pytest.mark.slow
+def test_constructed_turns_fly_as_in_bluesky(run_bluesky, tmp_path):
+    out = compare_with_bluesky(run_bluesky, tmp_path, 0, TURNS_CONTROLLER, plan=turns_plan(), table=turns_table(),
+                               max_steps=8000, case="c")
+    states = out["ref"]["states"]
+    switch = {int(c): float(states[(states[:, 2] == c) & (states[:, 10] == 1), 1].min()) for c in set(states[:, 2])
+              if (states[(states[:, 2] == c), 10] == 1).any()}
+    removals = {int(c): (t, CAUSES[int(k)]) for t, c, k in out["ref"]["removals"]}
+    print(f"  BlueSky: second waypoint active at {switch}; removals {removals}")
+    assert switch == TURNS_SWITCH_S and removals == TURNS_REMOVALS
 
 
 @pytest.mark.slow
@@ -461,6 +508,74 @@ def test_batched_tick_is_the_shared_controller_on_constructed_events():
     assert spawned["AC005"] < spawned["AC004"]
 
 
+def scaled(plan: airspace.EpisodePlan, factor: float) -> airspace.EpisodePlan:
+    """``plan`` shrunk in space and time (routes, spawn times): the same geometry, episodes ``factor`` as long."""
+    flights = tuple(airspace.Flight(f.callsign, round(f.spawn_time_s * factor, 2), f.waypoints_m * factor,
+                                    f.desired_cas_mps, route_index=f.route_index) for f in plan.flights)
+    return airspace.EpisodePlan(plan.case, plan.seed, plan.index, tuple(r * factor for r in plan.routes), flights)
+
+
+def mixed_queue(n: int = 4):
+    """Episodes of every case, shrunk to 0.15 (9 NM routes, spawns 9 to 180 s apart): routed and straight plans
+    side by side in one FastVectorEnv."""
+    for i in range(n):
+        for case in ("c", "a", "b", "training"):
+            yield scaled(airspace.plan_episode(case, 1, i), 0.15)
+
+
+def run_queue(env: FastVectorEnv, n_steps: int, p_decrease: float = 0.4, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    batch = env.reset()
+    out = [(batch, [])]
+    for _ in range(n_steps):
+        acts = rng.choice(3, size=len(batch.callsigns), p=[p_decrease, 1 - 2 * p_decrease, p_decrease])
+        step = env.step(acts)
+        out.append((step, list(env.removals)))
+        batch = step.batch
+    return out
+
+
+def test_batched_routes_are_the_shared_controller():
+    """Cases a, b, c and the training sector in one FastVectorEnv (a plan queue): the batched path gives the
+    shared Controller's bits, every removal rule firing, fly-by turns on and off the merge point."""
+    config = EnvConfig(case="a", controller=ControllerConfig(remove_stopped_in_los=True, eta_buffer_s=0.0))
+    env = FastVectorEnv(3, 7, config, plans=mixed_queue())
+    fast = run_queue(env, 1200)
+    ref = run_queue(FastVectorEnv(3, 7, config, plans=mixed_queue(), reference=True), 1200)
+    assert same_batch(fast[0][0], ref[0][0])
+    causes, cases = set(), set()
+    for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
+        assert np.array_equal(f.rewards, r.rewards), t
+        assert np.array_equal(f.terminated, r.terminated) and np.array_equal(f.truncated, r.truncated), t
+        assert same_batch(f.batch, r.batch) and same_batch(f.final, r.final), t
+        assert f_rem == r_rem, t
+        assert len(f.episodes) == len(r.episodes) and all(map(same_row, f.episodes, r.episodes)), t
+        causes |= {c for _, _, c, _ in f_rem}
+        cases |= {ep["case"] for ep in f.episodes}
+    assert causes == {"nmac", "destination", "eta", "stopped_in_los"} and {"a", "b", "c"} <= cases
+    assert any((env.snapshot(k).active_wp == 1).any() for k in range(3)), "aircraft past their first waypoint"
+
+
+def test_constructed_turns_as_bluesky_flew_them():
+    """turns_plan() with turns_table(): each second waypoint becomes active, and each aircraft leaves, in the
+    second it did in BlueSky 1.1.1 (test_constructed_turns_fly_as_in_bluesky)."""
+    env = FastVectorEnv(1, 0, EnvConfig(case="c", controller=ControllerConfig(**TURNS_CONTROLLER)))
+    table = turns_table()
+    batch = env.reset(plans=[turns_plan()])
+    switch, removals = {}, {}
+    while True:
+        snap = env.snapshot(0)
+        for cs, wp in zip(snap.callsigns, snap.active_wp, strict=True):
+            if wp == 1:
+                switch.setdefault(int(cs[2:]), snap.time_s)
+        step = env.step(table[[int(cs[2:]) for cs in batch.callsigns], int(env.time_s[0])])
+        removals.update({int(cs[2:]): (t, cause) for _, cs, cause, t in env.removals})
+        if step.episodes:
+            break
+        batch = step.batch
+    assert switch == TURNS_SWITCH_S and removals == TURNS_REMOVALS
+
+
 # --- alone (fast) ----------------------------------------------------------------------------------------
 def test_interface_shapes_and_masks():
     with FastVectorEnv(4, 3) as env:
@@ -496,6 +611,125 @@ def test_interface_shapes_and_masks():
 
 def straight(cs="AC000", actype=fastsim.ACTYPE, wps=((-20, 0), (0, 0), (20, 0))):
     return airspace.Flight(cs, 0.0, np.array(wps, float) * NM_TO_M, 100 * KT_TO_MPS, actype=actype)
+
+
+def test_plan_queue_flies_each_plan_once_and_stops():
+    """FastVectorEnv(plans=...): every episode takes the queue's next plan; an environment whose queue ran dry
+    stops (no rows, not stepped); each episode's row names its plan and queue position and is the row of that
+    plan flown alone."""
+    plans = [scaled(airspace.plan_episode(case, 2, i), 0.15) for i in range(2) for case in ("a", "c", "b")]
+    config = EnvConfig(case="a", max_episode_s=400.0)
+    env = FastVectorEnv(2, 0, config, plans=iter(plans))
+    assert not env.queue_done and env.queue_taken == 0
+    batch = env.reset()
+    assert env.queue_taken == 2 and [p.index for p in env.plans] == [0, 0]
+    with pytest.raises(RuntimeError, match="once"):
+        env.reset()
+    rows, envs_stepping = [], []
+    while not env.queue_done:
+        step = env.step(np.full(len(batch.callsigns), HOLD))
+        rows += step.episodes
+        batch = step.batch
+        envs_stepping.append(set(batch.env_index.tolist()))
+        assert not (set(batch.env_index.tolist()) & set(np.flatnonzero(env._stopped).tolist())), "no rows"
+    assert env.queue_taken == len(plans) and len(batch.callsigns) == 0
+    assert sorted(r["queue_index"] for r in rows) == list(range(len(plans)))
+    assert len(env.step(np.zeros(0, np.int64)).episodes) == 0, "a stopped env does not end again"
+    frozen = env.time_s
+    env.step(np.zeros(0, np.int64))
+    assert np.array_equal(env.time_s, frozen), "stopped environments are not stepped"
+    for r in rows:
+        plan = plans[r["queue_index"]]
+        assert (r["case"], r["seed"], r["index"]) == (plan.case, plan.seed, plan.index)
+        alone = FastVectorEnv(1, 0, config)
+        b = alone.reset(plans=[plan])
+        while True:
+            out = alone.step(np.full(len(b.callsigns), HOLD))
+            if out.episodes:
+                break
+            b = out.batch
+        drop = ("env", "env_seed", "episode", "case", "seed", "index", "queue_index")
+        assert same_row({k: v for k, v in r.items() if k not in drop},
+                        {k: v for k, v in out.episodes[0].items() if k not in drop})
+    limited = FastVectorEnv(2, 0, config, plans=plans, limit_s=lambda plan: 100.0 + 10 * plan.index)
+    batch, ends = limited.reset(), []
+    while not limited.queue_done:
+        step = limited.step(np.full(len(batch.callsigns), HOLD))
+        ends += [(r["index"], r["sim_time_s"]) for r in step.episodes]
+        batch = step.batch
+    assert sorted(ends) == [(0, 100.0)] * 3 + [(1, 110.0)] * 3, "limit_s(plan) overrides max_episode_s"
+    empty = FastVectorEnv(3, 0, config, plans=[])
+    assert len(empty.reset().callsigns) == 0 and empty.queue_done
+    with pytest.raises(ValueError, match="takes no plans"):
+        FastVectorEnv(1, 0, config, plans=plans).reset(plans=plans[:1])
+
+
+def test_fly_by_turn_measured_in_bluesky():
+    """An EC35 at 110 kt on HOLD through a 45 deg fly-by merge point, as BlueSky 1.1.1 flew it (case a's first
+    flight of episode (seed 0, index 1), created at 0 s, probed step by step): the turn begins 303.04 m before the
+    waypoint (radius TAS^2 / (g0 tan 25 deg) = 731.6 m, times tan 22.5 deg), the heading turns 4.5299 deg/s
+    (g0 tan 25 deg / TAS) for nine seconds and takes the rest in the tenth, LNAV goes off past the exit."""
+    wps = np.array([[-54800.26954074178, 9156.640118626992], [0.0, 0.0], [32274.919882343183, -45224.36452387506]])
+    lat, lon = fastsim.geo.enu_to_latlon(wps[:, 0], wps[:, 1], 0.0, 0.0)
+    lat, lon = (np.array([float(format(x, ".8f")) for x in v]) for v in (lat, lon))
+    atm = fastsim.atmosphere(float(format(1500.0, ".2f")) * fastsim.BLUESKY_FT_M)
+    cas = np.array([float(format(110.0, ".4f")) * fastsim.BLUESKY_KT_MPS])
+    tas = fastsim.cas_to_tas(cas, atm)
+    legdir = fastsim.bearing_deg(lat[:1], lon[:1], lat[1:2], lon[1:2])
+    nextqdr = fastsim.qdrdist(lat[1:2], lon[1:2], lat[2:3], lon[2:3])[0]
+    route = fastsim.Route(np.array([lat[1:]]), np.array([lon[1:]]), np.array([[nextqdr[0], fastsim.NO_NEXT_QDR]]),
+                          np.array([2]), np.array([0]), legdir, fastsim.turn_distance_m(tas, legdir, nextqdr))
+    assert route.turndist_m[0] == pytest.approx(303.0401601729891, abs=1e-9)
+    hdg = float(format(float(fastsim.geo.bearing_deg(*(wps[1] - wps[0]))), ".4f"))
+    state = (lat[:1], lon[:1], np.array([hdg]), tas, np.array([True]), np.array([hdg]))
+    headings, switched = [hdg], None
+    for t in range(1, 3000):
+        out, aptrk, route = fastsim.fly_route_second(*state, cas, route, atm)
+        state = (out.lat_deg, out.lon_deg, out.hdg_deg, out.tas_mps, out.lnav, aptrk)
+        headings.append(out.hdg_deg[0])
+        if switched is None and route.iactwp[0] == 1:
+            switched = t
+            assert route.turndist_m[0] == 0.0, "the exit is the last waypoint: no turn there"
+        if not out.lnav[0]:
+            break
+    assert switched == 957 and t == 1922
+    bluesky_deg = [99.48610576396028, 104.01597448591414, 108.545843207868, 113.07571192982186,
+                   117.60558065177572, 122.13544937372959, 126.66531809568345, 131.1951868176373,
+                   135.72505553959115, 140.254924261545, 144.49349333358532, 144.49349332167716]
+    assert headings[956:968] == pytest.approx(bluesky_deg, abs=1e-9)
+    assert np.diff(bluesky_deg)[:9] == pytest.approx([np.degrees(fastsim.G0_MPS2 * np.tan(np.radians(25.0))
+                                                                 / tas[0])] * 9, abs=1e-9)
+
+
+def test_fly_route_second_on_one_waypoint_is_fly_second():
+    """The whole fly-by rule on the training sector's one-waypoint diameters gives fly_second's bits: no turn
+    there is rate-limited and no waypoint is passed by another clause (flying away within 4 s is passing it)."""
+    rng = np.random.default_rng(0)
+    flights = [f for i in range(6) for f in airspace.plan_episode("training", 3, i).flights]
+    wps = np.array([f.waypoints_m for f in flights])
+    lat, lon = fastsim.geo.enu_to_latlon(wps[..., 0], wps[..., 1], 0.0, 0.0)
+    lat, lon = np.vectorize(lambda x: float(format(x, ".8f")))(np.stack([lat, lon]))
+    atm = fastsim.atmosphere(float(format(1500.0, ".2f")) * fastsim.BLUESKY_FT_M)
+    n = len(flights)
+    hdg0 = np.array([float(format(float(fastsim.geo.bearing_deg(*(w[1] - w[0]))), ".4f")) for w in wps])
+    cas = np.array([float(format(f.desired_cas_mps / KT_TO_MPS, ".4f")) * fastsim.BLUESKY_KT_MPS for f in flights])
+    straight = fastsim.leg(lat[:, 0], lon[:, 0], lat[:, 1], lon[:, 1])
+    route = fastsim.Route(lat[:, 1:], lon[:, 1:], np.full((n, 1), fastsim.NO_NEXT_QDR), np.ones(n, np.int64),
+                          np.zeros(n, np.int64), straight.legdir_deg, np.zeros(n))
+    tas = fastsim.cas_to_tas(cas, atm)
+    a = (lat[:, 0], lon[:, 0], hdg0, tas, np.ones(n, bool))
+    b = (*a, hdg0)
+    selspd = cas.copy()
+    for t in range(5000):
+        if t % 7 == 0:  # speeds from hover to vmax and back, as the advisories move them
+            selspd = fastsim.outside_mach_band(np.clip(selspd + rng.choice([-1, 0, 1], n) * 5 * KT_TO_MPS, 0, 72.0))
+        ka = fastsim.fly_second(*a, selspd, straight, atm)
+        kb, aptrk, route = fastsim.fly_route_second(*b, selspd, route, atm)
+        for x, y in zip(ka, kb, strict=True):
+            assert np.array_equal(x, y), t
+        a = (ka.lat_deg, ka.lon_deg, ka.hdg_deg, ka.tas_mps, ka.lnav)
+        b = (*a, aptrk)
+    assert not a[4].all() and a[4].any(), "some passed their waypoint, some not yet"
 
 
 def test_unflyable_plans_and_other_settings_are_refused():
@@ -630,6 +864,22 @@ def test_each_removal_rule():
     assert [(c, cause) for _, c, cause, _ in removals] == [("AC000", "nmac"), ("AC001", "nmac")]
     assert removals[0][3] == removals[1][3] and step.episodes[0]["nmacs"] == 1
     assert step.episodes[0]["los_time_s"] > 0.0
+
+
+def test_no_advisory_keeps_the_selected_speed():
+    """NO_ADVISORY rows get no speed command (the plugin's policy none): the CAS stays the created one, exactly."""
+    env = FastVectorEnv(1, 0)
+    plan = one_route_plan((0.0, [[0, 0], [3, 0]], 100), (0.0, [[0, 5], [3, 5]], 80))
+    removals, _, step = fly(env, plan, lambda cs, t: fastsim.NO_ADVISORY if cs == "AC000" else DECREASE)
+    assert step.episodes[0]["removed_destination"] == 1 and step.episodes[0]["removed_eta"] == 1
+    batch = env.reset(plans=[plan])
+    created = float(format(100.0, ".4f")) * fastsim.BLUESKY_KT_MPS
+    for _ in range(50):
+        assert env.snapshot(0).cas_mps[0] == pytest.approx(created, abs=1e-12)
+        batch = env.step(np.full(len(batch.callsigns), fastsim.NO_ADVISORY)).batch
+    assert env._selspd[0, 0] == created and env._selspd[0, 1] == float(format(80.0, ".4f")) * fastsim.BLUESKY_KT_MPS
+    with pytest.raises(ValueError, match="NO_ADVISORY"):
+        env.step(np.full(len(batch.callsigns), -2))
 
 
 def test_case_c_early_termination_removes_aircraft_stopped_in_los_only_when_on():
