@@ -34,7 +34,7 @@ import torch
 from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import INTRUDER_DIM, EnvConfig
-from marl_sa.metrics import ADHERENCE_TOL_MPS, HOVER_CAS_MPS
+from marl_sa.metrics import HOVER_CAS_MPS, adherent
 from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
@@ -449,7 +449,7 @@ class Rollout:
             mean_reward=float(cat["rewards"].mean()) if n_total else math.nan,
             nmacs=int((cat["rewards"] <= NMAC_REWARD).sum()) // 2,
             los_s=los_rows / 2.0,  # each pair is seen by both aircraft
-            speed_adherence=float((np.abs(ownship[:, 1]) <= ADHERENCE_TOL_MPS).mean()) if n_total else math.nan,
+            speed_adherence=float(adherent(ownship[:, 1]).mean()) if n_total else math.nan,
             hover_share=float((ownship[:, 0] < HOVER_CAS_MPS).mean()) if n_total else math.nan,
         )
         return batch, stats
