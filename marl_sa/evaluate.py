@@ -93,7 +93,8 @@ METRIC_COLUMNS = ("density", "aircraft", "nmacs", "los_time_s", "speed_adherence
                   "sim_time_s", "hover_share", "removed_destination", "removed_eta", "removed_nmac",
                   "removed_stopped_in_los")
 COLUMNS = ("policy", "weights_seed", "scenario", "case", "seed", "index", "nominal_density", *METRIC_COLUMNS,
-           "actions", "stop_in_los", "wall_s", "status", "ended", "time_limit_s", "warnings", "policy_spec", "path")
+           "actions", "stop_in_los", "backend", "wall_s", "status", "ended", "time_limit_s", "warnings", "policy_spec",
+           "path")
 
 # The summary's metrics, in the paper's column order, with the labels of tab:model-safety.
 SUMMARY_METRICS = (("nmacs", "NMACs"), ("speed_adherence", "Speed Adher."), ("los_time_s", "LoS Time (s)"))
@@ -650,6 +651,7 @@ def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | N
                seed=_fmt(scenario.seed), index=_fmt(scenario.index), nominal_density=_fmt(scenario.nominal_density),
                status=status, time_limit_s=_fmt(float(job["time_limit_s"])),
                policy_spec=policy.spec, path=str(scenario.path), actions=job["actions"],
+               backend=job.get("backend", "bluesky"),
                stop_in_los="on" if job["stop_in_los"] else "off")
     if result is not None:
         row["wall_s"] = f"{result.get('wall_s', 0.0):.2f}"
@@ -809,6 +811,90 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
         _stop(workers.values())
 
 
+def _check_fast(jobs: list[tuple[Policy, Scenario, dict]], args) -> None:
+    """Refuse what the fast backend does not fly, before anything runs."""
+    from marl_sa.evaluate_fast import FastBackendError, plan_of
+
+    mvp = sorted({p.label for p, _, _ in jobs if p.spec == "mvp"})
+    if mvp:
+        raise UsageError("--backend fast: mvp is BlueSky's own resolution; evaluate it with --backend bluesky "
+                         "(and the other policies on the fast backend into the same --out)")
+    if args.tracks:
+        raise UsageError("--backend fast writes no tracks: replay the episodes you want to draw with --backend "
+                         "bluesky --tracks")
+    for _, s, _ in jobs:
+        try:
+            plan_of(s)
+        except FastBackendError as err:
+            raise UsageError(f"--backend fast: {err}") from None
+
+
+def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows_file, echo, args, n_workers: int,
+              workdir: Path, out: Path) -> bool:
+    """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed."""
+    from marl_sa.evaluate_fast import crosscheck_mismatches, crosscheck_sample, fly, plan_of
+
+    groups: dict[tuple, list] = {}
+    for p, s, job in jobs:
+        groups.setdefault((p.label, s.case, job["stop_in_los"]), []).append((p, s, job))
+    fast_rows: list[tuple[dict, tuple]] = []
+    for (_, case, stop), group in groups.items():
+        policy = group[0][0]
+        model = None
+        if policy.spec not in BASELINES:
+            from marl_sa.checkpoint import CheckpointError, load_policy
+
+            try:
+                model = load_policy(policy.spec)[0].eval()
+            except CheckpointError as err:
+                run.broken_policies[policy.label] = str(err)
+                continue
+        plans = [plan_of(s) for _, s, _ in group]
+        limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in group}
+        sample_seed = group[0][2]["sample_seed"]
+
+        def finished(k: int, metrics: dict, group=group) -> None:
+            p, s, job = group[k]
+            limit = job["time_limit_s"]
+            result = {"metrics": {c: _fmt(metrics.get(c)) for c in METRIC_COLUMNS}, "wall_s": 0.0, "warnings": [],
+                      "ended": "time_limit" if metrics["sim_time_s"] >= limit else "all_gone"}
+            row = _episode_row(p, s, job, result, "ok")
+            fast_rows.append((row, group[k]))
+            writer.writerow(row)
+            rows_file.flush()
+            run.done += 1
+            echo(f"[{run.done}/{run.total}] {p.label} {s.name}: nmacs {_float(row['nmacs']):.0f}, LoS "
+                 f"{_float(row['los_time_s']):.0f} s, adherence {_float(row['speed_adherence']):.3f}, density "
+                 f"{_float(row['density']):.0f} (fast)")
+
+        fly(model, plans, case=case, stop_in_los=stop, sample_seed=sample_seed,
+            limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
+            progress=finished)
+    checkable = [(row, j) for row, j in fast_rows if row["actions"] != "sampled"]
+    picks = crosscheck_sample(len(checkable), args.crosscheck, np.random.default_rng(0))
+    if not picks:
+        if fast_rows:
+            print("cross-check: none (" + ("sampled actions are not replayed" if not checkable else "--crosscheck 0")
+                  + ")", flush=True)
+        return False
+    print(f"cross-check: {len(picks)} of the {len(checkable)} fast episodes replayed in BlueSky", flush=True)
+    import io
+
+    buffer = io.StringIO()
+    csv.writer(buffer).writerow(COLUMNS)
+    replay_jobs = [(p, s, dict(job, backend="bluesky", track_path=None)) for _, (p, s, job) in
+                   (checkable[k] for k in picks)]
+    replay = _Run(out, total=len(replay_jobs))
+    run_batch(replay_jobs, replay, buffer, n_workers, workdir, (), echo=lambda text: print(f"  {text}", flush=True))
+    bluesky_rows = list(csv.DictReader(buffer.getvalue().splitlines()))
+    problems = crosscheck_mismatches([checkable[k][0] for k in picks], bluesky_rows)
+    for line in problems:
+        print(f"cross-check mismatch: {line}", file=sys.stderr)
+    print(f"cross-check: {len(picks) - len(problems)} of {len(picks)} episodes agree with BlueSky"
+          + ("" if problems else " (NMACs, LoS seconds, adherence, removals by cause)"), flush=True)
+    return bool(problems)
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt  # SIGTERM stops a run as Ctrl-C does: rows so far kept, summary written
 
@@ -896,6 +982,7 @@ def evaluate(args) -> int:
     rows_path = out / "episodes.csv"
     done_rows, rows_file = _open_rows(rows_path, args.retry_failed)
     progress = None
+    crosscheck_failed = False
     try:
         known = {(r["policy"], r["weights_seed"]): r["policy_spec"] for r in done_rows}
         choice = {(r["policy"], r["weights_seed"]): r["actions"] for r in done_rows if r["actions"]}
@@ -940,18 +1027,23 @@ def evaluate(args) -> int:
                 progress.write(f"[{run.done}/{run.total}] {p.label} {s.name}: failed: {reason}{hint}", file=sys.stdout)
                 continue
             job["file_problems"] = list(s.problems)
+            job["backend"] = args.backend
             jobs.append((p, s, job))
+        if args.backend == "fast":
+            _check_fast(jobs, args)
         n_workers = args.workers or os.cpu_count() or 1
         interrupted = False
         previous = signal.signal(signal.SIGTERM, _interrupt)
         # A background job starts with SIGINT ignored (so no KeyboardInterrupt): take it explicitly too.
         previous_int = signal.signal(signal.SIGINT, _interrupt)
-        try:
-            if jobs:
-                from marl_sa import sim
+        from marl_sa import sim
 
-                workdir = Path(args.bluesky_dir) if args.bluesky_dir else sim.DEFAULT_WORKDIR
-                plugins = tuple(p.strip().upper() for p in (args.plugins or "").split(",") if p.strip())
+        workdir = Path(args.bluesky_dir) if args.bluesky_dir else sim.DEFAULT_WORKDIR
+        plugins = tuple(p.strip().upper() for p in (args.plugins or "").split(",") if p.strip())
+        try:
+            if jobs and args.backend == "fast":
+                crosscheck_failed = _run_fast(jobs, run, writer, rows_file, echo, args, n_workers, workdir, out)
+            elif jobs:
                 run_batch(jobs, run, rows_file, n_workers, workdir, plugins, echo=echo)
         except KeyboardInterrupt:
             interrupted = True
@@ -976,7 +1068,7 @@ def evaluate(args) -> int:
     if failed:
         print(f"error: {failed} of the {len(rows)} rows of {rows_path} failed (see their status column)",
               file=sys.stderr)
-    return EXIT_FAILED if run.broken_policies or failed else EXIT_OK
+    return EXIT_FAILED if run.broken_policies or failed or crosscheck_failed else EXIT_OK
 
 
 # --------------------------------------------------------------------------------------- summaries
@@ -1279,6 +1371,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", nargs="+", action="extend", metavar="POLICY",
                    help="none, mvp, a checkpoint (.safetensors of python -m marl_sa.train, or its run folder), "
                         "or TAG=checkpoint to name its column; several side by side")
+    p.add_argument("--backend", choices=("bluesky", "fast"), default="bluesky",
+                   help="bluesky (default): each file replayed in BlueSky through the plugin; fast: the files of "
+                        "marl_sa.scenarios flown by marl_sa.fastsim, many at once, with a BlueSky cross-check of a "
+                        "sample (--crosscheck); mvp and foreign files stay on bluesky")
+    p.add_argument("--crosscheck", type=int, default=None, metavar="K",
+                   help="with --backend fast: replay K of its episodes in BlueSky, which must agree on every one "
+                        "(default 2%%, at least 3; 0: none); a mismatch fails the run's exit status")
     p.add_argument("--seeds", default="", metavar="0,1,2",
                    help="weight seeds of the checkpoint paths that hold {seed}: each becomes one column evaluated "
                         "with every seed's weights (rows say which in weights_seed); its cells are over episodes "

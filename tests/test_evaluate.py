@@ -832,3 +832,38 @@ def test_seeds_make_one_column_of_several_checkpoints(tmp_path):
         E.resolve_policies(["none"], ["0"])
     with pytest.raises(E.UsageError, match="no checkpoint"):
         E.resolve_policies([str(tmp_path / "transformer-1-s{seed}")], ["0", "2"])
+
+
+def test_the_fast_backend_refuses_what_it_cannot_fly(tmp_path, capsys):
+    foreign = write_scenarios(tmp_path / "scn", ["crossing", "headon"])
+    refusals = (("mvp", ["--cases", "a", "--episodes", "1"], "mvp is BlueSky's own resolution"),
+                ("none", ["--scenarios", str(foreign)], "flies the files of python -m marl_sa.scenarios"))
+    for policy, where, says in refusals:
+        code = E.main(["--policy", policy, *where, "--backend", "fast", "--out", str(tmp_path / f"out-{policy}")])
+        err = capsys.readouterr().err
+        assert code == E.EXIT_USAGE and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def _fast_and_bluesky(tmp_path, bluesky_workdir, policies, cases, episodes, crosscheck):
+    out = tmp_path / "fast"
+    code = E.main(["--policy", *policies, "--cases", cases, "--episodes", str(episodes), "--backend", "fast",
+                   "--crosscheck", str(crosscheck), "--out", str(out), "--workers", "2",
+                   "--bluesky-dir", str(bluesky_workdir)])
+    return code, E.read_rows(out / "episodes.csv")
+
+
+def test_fast_backend_rows_and_a_bluesky_crosscheck_that_agrees(tmp_path, bluesky_workdir, capsys):
+    code, rows = _fast_and_bluesky(tmp_path, bluesky_workdir, ["none"], "a", 3, 1)
+    said = capsys.readouterr()
+    assert code == E.EXIT_OK, said.err
+    assert [r["backend"] for r in rows] == ["fast"] * 3 and all(r["status"] == "ok" for r in rows)
+    assert "cross-check: 1 of 1 episodes agree with BlueSky" in said.out
+    assert (tmp_path / "fast" / "summary.md").is_file()
+
+
+@pytest.mark.slow
+def test_fast_backend_agrees_with_bluesky_for_the_shipped_policy_on_every_case(tmp_path, bluesky_workdir, capsys):
+    code, rows = _fast_and_bluesky(tmp_path, bluesky_workdir, ["tf=checkpoints/transformer-1", "none"], "a,b,c", 4, 8)
+    said = capsys.readouterr()
+    assert code == E.EXIT_OK, said.err
+    assert len(rows) == 24 and "cross-check: 8 of 8 episodes agree with BlueSky" in said.out
