@@ -3,8 +3,9 @@
     python experiments/bench_fastsim.py                      # 8, 32 and 128 fast envs vs 2 BlueSky workers, 2000 s each
     python experiments/bench_fastsim.py --horizon 4096 --out bench.json
     python experiments/bench_fastsim.py --skip-bluesky --policy checkpoints/transformer-1/policy.safetensors
+    python experiments/bench_fastsim.py --skip-bluesky --case a     # an evaluation case's routes and turns
 
-Both run the training sector from reset with a uniform random policy in the loop (no network): each
+Both run the training sector (or ``--case``) from reset with a uniform random policy in the loop (no network): each
 environment is stepped ``--horizon`` seconds, so both see the same traffic density per env-step (the
 aircraft rows per env-step are printed to show it); the fast backend is also timed over the BlueSky run's
 number of env-steps. Only the step loop is timed (not BlueSky's start or the first reset); the fast runs
@@ -25,11 +26,19 @@ import time
 
 import numpy as np
 
+from marl_sa import airspace
+from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.fastsim import FastVectorEnv
 from marl_sa.vector import VectorEnv
 
 PAPER_ENV_STEPS = 200 * 8 * 4096  # updates x environments x seconds per rollout
+
+
+def bench_config(case: str) -> EnvConfig:
+    """The case's environment as training and evaluation fly it (case c with its early termination)."""
+    return EnvConfig(case=case, controller=ControllerConfig(
+        remove_stopped_in_los=case in airspace.EARLY_TERMINATION_CASES))
 
 
 def cpu_s(pids) -> float:
@@ -85,7 +94,7 @@ def rollout_share(args, n_envs: int) -> dict:
     model, _, _ = checkpoint.load_policy(args.policy)
     best = None
     for k in range(args.repeats):
-        env = FastVectorEnv(n_envs, args.seed + k, EnvConfig())
+        env = FastVectorEnv(n_envs, args.seed + k, bench_config(args.case))
         batch = train.collect(env, env.reset(), model, 100, train.Rollout(), [])  # into traffic first
         timed, rollout = _TimedSteps(env), train.Rollout()
         t0 = time.perf_counter()
@@ -103,6 +112,8 @@ def main(argv=None) -> int:
     parser.add_argument("--bluesky-envs", type=int, default=2, help="BlueSky workers (one process each)")
     parser.add_argument("--horizon", type=int, default=2000, help="seconds each environment is stepped")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--case", default="training", choices=airspace.CASES,
+                        help="airspace case (default training; c with its early termination)")
     parser.add_argument("--repeats", type=int, default=3, help="fast runs to take the best of")
     parser.add_argument("--skip-bluesky", action="store_true", help="time the fast backend only")
     parser.add_argument("--workdir", default=None, help="BlueSky workdir (default: a temporary folder)")
@@ -112,7 +123,7 @@ def main(argv=None) -> int:
     if min(args.fast_envs) < 1 or args.horizon < 1 or args.repeats < 1:
         parser.error("--fast-envs, --horizon and --repeats must be positive")
 
-    config = EnvConfig()
+    config = bench_config(args.case)
 
     def fast(n_envs, n_steps):
         runs = [run(FastVectorEnv(n_envs, args.seed, config), n_steps, args.seed) for _ in range(args.repeats)]

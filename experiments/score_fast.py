@@ -1,15 +1,15 @@
-"""Score policies on held-out training-sector episodes in the fast backend (marl_sa.fastsim).
+"""Score policies on held-out episodes of a case in the fast backend (marl_sa.fastsim).
 
-    python experiments/score_fast.py RUN_OR_POLICY... [--episodes 50] [--seed 0] [--sample] [--envs 16]
-        [--out scores.csv]
+    python experiments/score_fast.py RUN_OR_POLICY... [--case training] [--episodes 50] [--seed 0] [--sample]
+        [--envs 16] [--out scores.csv]
 
-Each policy flies episodes 0..K-1 of the evaluation set (training, SEED): the plans that
-``python -m marl_sa.scenarios`` writes and ``python -m marl_sa.evaluate --cases training`` replays in
-BlueSky, so they are held out from training traffic (another generator stream). The fast backend flies them
-as BlueSky does (tests/test_fastsim.py; experiments/results/backend_proof); cases a, b and c need BlueSky
-(``python -m marl_sa.evaluate``). Actions are the policy's most likely ones, or drawn from it with
-``--sample``. One CSV row per (policy, episode) with the episode metrics, then a summary per policy on stdout:
-mean adherence, NMACs, LoS pair-seconds, share of aircraft removed at their ETA deadline, hover share.
+Each policy flies episodes 0..K-1 of the evaluation set (CASE, SEED): the plans that
+``python -m marl_sa.scenarios`` writes and ``python -m marl_sa.evaluate --cases CASE`` replays in BlueSky,
+so they are held out from training traffic (another generator stream). The fast backend flies them as
+BlueSky does (tests/test_fastsim.py; experiments/results/backend_proof), ``--envs`` at a time from its plan
+queue, with case (c)'s early termination in case (c). Actions are the policy's most likely ones, or drawn from
+it with ``--sample``. One CSV row per (policy, episode) with the episode metrics, then a summary per policy on
+stdout: mean adherence, NMACs, LoS pair-seconds, share of aircraft removed at their ETA deadline, hover share.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import torch
 
 from marl_sa import airspace
 from marl_sa.checkpoint import CheckpointError, load_policy
+from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig
 from marl_sa.fastsim import FastVectorEnv
 from marl_sa.policy import policy_actions
@@ -36,29 +37,27 @@ def policy_path(spec: str) -> Path:
     return path / "policy" if path.is_dir() else path.with_suffix("")
 
 
-def fly(model, plans: list, n_envs: int, generator: torch.Generator | None) -> list[dict]:
-    """The metrics row of each plan's episode, in plan order: n_envs at a time, each env's first episode."""
-    rows: list[dict] = []
-    for start in range(0, len(plans), n_envs):
-        chunk = plans[start:start + n_envs]
-        env = FastVectorEnv(len(chunk), 0, EnvConfig())
-        batch = env.reset(plans=chunk)
-        first: dict[int, dict] = {}
-        while len(first) < len(chunk):
-            actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask,
-                                     deterministic=generator is None, generator=generator)
-            out = env.step(actions)
-            for ep in out.episodes:
-                first.setdefault(ep["env"], ep)
-            batch = out.batch
-        env.close()
-        rows += [first[k] for k in range(len(chunk))]
-    return rows
+def fly(model, plans: list, n_envs: int, generator: torch.Generator | None, case: str = "training") -> list[dict]:
+    """The metrics row of each plan's episode, in plan order: ``n_envs`` episodes at a time from the queue."""
+    config = EnvConfig(case=case, controller=ControllerConfig(
+        remove_stopped_in_los=case in airspace.EARLY_TERMINATION_CASES))
+    env = FastVectorEnv(min(n_envs, len(plans)), 0, config, plans=plans)
+    rows: dict[int, dict] = {}
+    batch = env.reset()
+    while not env.queue_done:
+        actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask,
+                                 deterministic=generator is None, generator=generator)
+        out = env.step(actions)
+        rows.update((ep["queue_index"], ep) for ep in out.episodes)
+        batch = out.batch
+    env.close()
+    return [rows[k] for k in range(len(plans))]
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("policies", nargs="+", metavar="RUN_OR_POLICY")
+    p.add_argument("--case", default="training", choices=airspace.CASES, help="airspace case (default training)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="evaluation set seed (default 0)")
     p.add_argument("--envs", type=int, default=16, help="episodes flown at once")
@@ -68,7 +67,7 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.envs < 1:
         p.error("--episodes and --envs must be at least 1")
     torch.set_num_threads(1)
-    plans = [airspace.plan_episode("training", args.seed, i) for i in range(args.episodes)]
+    plans = [airspace.plan_episode(args.case, args.seed, i) for i in range(args.episodes)]
     all_rows = []
     print("| policy | episodes | adherence | NMACs | LoS (s) | ETA removals | hover share |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
@@ -79,7 +78,7 @@ def main(argv=None) -> int:
             print(f"error: {spec}: {err}", file=sys.stderr)
             return 1
         generator = torch.Generator().manual_seed(args.seed) if args.sample else None
-        rows = fly(model.eval(), plans, args.envs, generator)
+        rows = fly(model.eval(), plans, args.envs, generator, args.case)
         for i, r in enumerate(rows):
             r.update(policy=spec, index=i, actions="sampled" if args.sample else "greedy",
                      eta_share=r["removed_eta"] / r["aircraft"] if r["aircraft"] else float("nan"))

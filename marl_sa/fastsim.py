@@ -1,31 +1,50 @@
-"""A batched training backend: every environment of the training sector in one NumPy program, no BlueSky.
+"""The batched backend: many environments of any case in one NumPy program, no BlueSky.
 
 `FastVectorEnv` has the interface and the semantics of `marl_sa.vector.VectorEnv` (reset, step, close,
 pids, context manager; the same `Batch` and `VecStep`) and the same traffic: worker seed k is
 ``SeedSequence(seed).generate_state(n_envs)[k]`` and each reset draws the episode seed from
 ``default_rng(worker_seed).integers(2**31)``, so a seed flies the BlueSky env's plans. Only the simulator
-is replaced. Training only: evaluation, the plugin and every case but "training" stay on BlueSky.
+is replaced. It flies every plan `marl_sa.airspace` makes (SUPPORTED_CASES: the training sector and cases a,
+b and c) and refuses, naming the flight, any plan it cannot fly as BlueSky does (`check_flyable`). For
+evaluation, ``plans=`` is a queue: every episode of every environment takes its next plan, and an environment
+whose queue has run dry stops (`queue_done`); ``limit_s`` sets each plan's time limit, and the action
+NO_ADVISORY issues no speed command (the plugin's policy ``none``).
 
-What BlueSky 1.1.1 does for these flights, read in its source and measured on an EC35 in detached BlueSky at
-DT 1 (tests/test_fastsim.py flies both side by side):
+What BlueSky 1.1.1 does for these flights, read in its source (traffic/autopilot.py, activewpdata.py,
+route.py, traffic.py, aporasas.py, tools/geo/src_cpp, OpenAP's perfoap.py) and measured on EC35s in detached
+BlueSky at DT 1 (tests/test_fastsim.py flies both side by side: positions within 4e-9 m, the same waypoint
+switches, removals and metrics, second by second):
 
-* Spawn. `SeparationEnv` stacks CRE/ADDWPT/LNAV once sim time >= the spawn time, unless an aircraft in the
-  sky is within `env.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by second,
-  and a later flight may go first: BlueSky's rows, and so the batch's, are in creation order). BlueSky runs
-  the commands at the start of the next 1 s step, which also moves the aircraft: a flight due at t is first
-  seen at ceil(t) + 1. The stack reads the commands' text: lat/lon with 7 decimals, CAS in kt with 4 decimals
-  times BlueSky's knot (0.514444 m/s), altitude in ft with 2 decimals. The route is one waypoint, the exit
-  (env.py adds waypoints[1:]); LNAV ON goes direct to it and stores the leg direction.
-* Lateral. Each step the autopilot's track is the great-circle bearing (`geo.qdrdist`) from the aircraft to
-  the waypoint, and the heading takes it at once: along these straight diameters it changes by under 0.001
-  deg per step against a turn-rate limit of at least 3.6 deg/s (25 deg bank at vmax), so no turn is ever
-  rate-limited, and a one-waypoint route has no fly-by turn. Positions integrate on BlueSky's sphere:
+* Spawn. `SeparationEnv` stacks CRE/ADDWPT/LNAV/VNAV once sim time >= the spawn time, unless an aircraft in
+  the sky is within `env.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by
+  second, and a later flight may go first: BlueSky's rows, and so the batch's, are in creation order).
+  BlueSky runs the commands at the start of the next 1 s step, which also moves the aircraft: a flight due at
+  t is first seen at ceil(t) + 1. The stack reads the commands' text: lat/lon with 8 decimals, CAS in kt with
+  4 decimals times BlueSky's knot (0.514444 m/s), altitude in ft with 2 decimals, the CRE heading (the first
+  leg's) with 4. The route is waypoints[1:] (the exit; in cases a, b and c a merge point, crossing or interior
+  waypoint, then the exit). Each ADDWPT ends in `Route.direct` to the first waypoint, so the last one leaves:
+  the leg direction (`actwp.curlegdir`) = the bearing from the spawn point to it, and its fly-by turn
+  distance from the TAS at creation (below). VNAV OFF leaves the selected speed to the advisories alone.
+* Lateral. Each step `Autopilot.update` takes the bearing and distance to the active waypoint (the compiled
+  `geo.qdrdist`, which BlueSky's settings.cfg prefers: the great-circle bearing, a haversine on the WGS-84
+  radius at the mean latitude), then `ActiveWaypoint.reached` at the position the step starts from: passed
+  when the bearing differs from the leg direction by > 90 deg, or within 4 s of flight and the heading > 90
+  deg off the bearing, or closer than the turn distance. A reached last waypoint switches LNAV off; another
+  makes the next one active (`wppassingcheck`): its leg direction is the bearing to it from that position,
+  its turn distance is computed then, from the TAS then. The autopilot's track is the bearing to the active
+  waypoint while LNAV is on and keeps its last value after. The heading turns toward the track at
+  g0 tan(25 deg) / TAS rad/s (`Traffic.update_airspeed`, the default bank; 4.53 deg/s at 110 kt, 3.6 deg/s
+  at vmax, instant in a hover), or takes it where less is left. Positions integrate on BlueSky's sphere:
   lat += v_n dt / R, then lon += v_e dt / (R cos lat_new).
-* Arrival. `ActiveWaypoint.reached` calls the waypoint passed when the bearing to it differs from the leg
-  direction by more than 90 deg (its other clause, within 4 s and flying away, is the same event on a
-  straight leg; a last waypoint's turn distance is 0). It tests the position at the start of a step and,
-  for the last waypoint, switches LNAV off, so the controller sees LNAV off (and removes the aircraft,
-  "destination") in the snapshot one second after the pass.
+* Fly-by turns (`ActiveWaypoint.calcturn`, a waypoint without FLYTURN settings): radius TAS^2 / (g0 tan 25
+  deg), turn distance radius * tan(half the track change from the leg into the waypoint to the leg out of
+  it); 0 at a last waypoint. A 45 deg merge at 110 kt: 731.6 m and 303.0 m, then 9 s at the full rate and
+  the rest in the tenth; a 175 deg reversal at 110 kt begins 17.6 km early. Nothing slows the aircraft for
+  a turn (turn speeds need VNAV). On the training sector's straight one-waypoint diameters none of this
+  binds: no rate-limited turn (under 0.001 deg per step), no turn distance, and passing is the leg-direction
+  clause, so those environments fly `fly_second`, the same bits at less cost; multi-waypoint plans fly
+  `fly_route_second`. Arrival: the controller sees LNAV off (and removes the aircraft, "destination") in the
+  snapshot one second after the last waypoint is passed.
 * Speed. The CAS target becomes a TAS target (`vcasormach2tas`), limited to [vmin, vmax] = [-20, 71.95]
   m/s (OpenAP EC35; for rotorcraft BlueSky applies these CAS limits to TAS), and TAS moves to it at a constant
   3.5 m/s^2 (OpenAP's rotor axmax; 6.8 kt/s), reaching it exactly in the step where less is left: no lag, no
@@ -36,14 +55,16 @@ DT 1 (tests/test_fastsim.py flies both side by side):
   env's targets out of the band (the nearer of 0 and 2 m/s), and so does this module (`outside_mach_band`).
 
 The per-second logic is the controller's (`Controller.update`): desired CAS = the CAS of the first tick,
-deadline = first-seen time + route length left / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival
-and deadline, and the reward, features and LoS/NMAC events from the shared kernels the controller uses
-(the geometry once, then `PairGeometry.separation_masks`, `reward.reward_of`, `features.observe_pairs`), each
-called once per second for all environments: the geometry is `metrics.pairwise_groups`, which pairs each
-aircraft with its own environment's aircraft only (E n^2 pair entries, not the (E n)^2 of one sky of them
-all), bit for bit as a call per environment would. The episode metrics are `metrics.EpisodeMetrics`'s sums
-kept as arrays. ``reference=True`` runs the shared `Controller` itself, one per environment and one call per
-second (several times slower): the tests hold the batched path to it.
+deadline = first-seen time + route length left (`sim.route_remaining_m`: to the active waypoint and along
+every leg after it) / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival, deadline and (case c's
+early termination, when the config switches it on) stopped in LoS, and the reward, features and LoS/NMAC
+events from the shared kernels the controller uses (the geometry once, then `PairGeometry.separation_masks`,
+`reward.reward_of`, `features.observe_pairs`), each called once per second for all environments: the
+geometry is `metrics.pairwise_groups`, which pairs each aircraft with its own environment's aircraft only
+(E n^2 pair entries, not the (E n)^2 of one sky of them all), bit for bit as a call per environment would.
+The episode metrics are `metrics.EpisodeMetrics`'s sums kept as arrays. ``reference=True`` runs the shared
+`Controller` itself, one per environment and one call per second (several times slower): the tests hold the
+batched path to it.
 """
 
 from __future__ import annotations
@@ -334,13 +355,22 @@ def _stack_float(value: float, fmt: str) -> float:
 
 
 class FastVectorEnv:
-    """``n_envs`` training-sector environments in one process; ``reset()`` then ``step(actions)``.
+    """``n_envs`` environments of ``config.case`` in one process; ``reset()`` then ``step(actions)``.
 
     A drop-in for `marl_sa.vector.VectorEnv` in training (``workdir`` and ``step_timeout_s`` are accepted
     and unused: there is no BlueSky and no worker). Beyond its interface: ``removals``, the removals of the
     last call as (env, callsign, cause, time_s); `time_s`; `snapshot(k)`, environment k's traffic as a
-    `sim.Snapshot`; ``reset(plans=...)``. ``reference=True`` runs the shared `Controller` per environment
-    and second instead of the batched logic: the same results, several times slower (the tests' yardstick).
+    `sim.Snapshot`; ``reset(plans=...)``, the first episode's plan of each environment. ``reference=True`` runs
+    the shared `Controller` per environment and second instead of the batched logic: the same results, several
+    times slower (the tests' yardstick).
+
+    ``plans`` (any iterable of `airspace.EpisodePlan`, read lazily): the plan queue of an evaluation. Every
+    episode of every environment takes the queue's next plan (environment order at reset(), then as episodes
+    end); an environment whose queue has run dry stops: it contributes no batch rows and is not stepped. Each
+    finished episode's dict then also carries the plan's ``case``, ``seed`` and ``index`` and its
+    ``queue_index`` (position in the queue); `queue_done` says when every plan's episode has ended, and
+    `queue_taken` how many have started. ``limit_s(plan)``: each episode's time limit in seconds, instead of
+    ``config.max_episode_s`` (or the plan's expected duration + the ETA buffer + 1 h).
     """
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
