@@ -62,6 +62,7 @@ def fly_bluesky(model, plan, worker_seed: int, max_steps: int, workdir: str):
         if out.done:
             episode = out.episode
             break
+    env.close()  # the next episode's env takes this process's BlueSky
     return log, episode
 
 

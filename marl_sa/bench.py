@@ -78,9 +78,11 @@ def _child(args) -> None:
     from marl_sa.sim import SimSettings
 
     plan = bench_plan(args.aircraft)
-    env = SeparationEnv(EnvConfig(plan=plan), seed=0, workdir=args.workdir)
-    # The same BlueSky with its own conflict detection on (ASAS ON, 5 NM, 120 s), as notes/bluesky.md measured.
-    env_asas = SeparationEnv(EnvConfig(plan=plan, settings=SimSettings(asas=True)), seed=0, workdir=args.workdir)
+    plain = EnvConfig(plan=plan)
+    # The same BlueSky with its own conflict detection on (ASAS ON, 5 NM, 120 s), as notes/bluesky.md measured:
+    # one env (a process has one), its settings swapped before the reset that applies them.
+    with_asas = EnvConfig(plan=plan, settings=SimSettings(asas=True))
+    env = SeparationEnv(plain, seed=0, workdir=args.workdir)
     bs = env._sim.bs
 
     def raw(steps):
@@ -112,7 +114,8 @@ def _child(args) -> None:
     for line in sys.stdin:
         kind, steps = line.split()
         # The aircraft, created by the env's own commands: the same traffic every time.
-        (env_asas if kind == "raw_asas" else env).reset(seed=0)
+        env.config = with_asas if kind == "raw_asas" else plain
+        env.reset(seed=0)
         assert bs.traf.ntraf == args.aircraft
         if kind == "profile":
             out = _profile(env, int(steps))

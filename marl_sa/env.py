@@ -128,9 +128,9 @@ class SeparationEnv(ParallelEnv):
             "mask": gymnasium.spaces.MultiBinary(self.max_intruders),
         })
         self._act_space = gymnasium.spaces.Discrete(N_ACTIONS)
-        # Last, so that no error after it can leave a hold taken. ``hold`` (marl_sa.vector's in-process
-        # environment): this env has the process's BlueSky to itself until close().
-        self._sim = sim.Simulation(workdir, plugins=(), hold=hold)
+        # Last, so that no error after it can leave a hold taken. A process has one BlueSky: this env has it to
+        # itself until close(), and a second env beside it is refused rather than silently fed the same sky.
+        self._sim = sim.Simulation(workdir, plugins=(), hold=hold or "a SeparationEnv")
 
     def observation_space(self, agent):
         return self._obs_space  # one object for every agent and call, as PettingZoo requires
@@ -270,7 +270,7 @@ class SeparationEnv(ParallelEnv):
         return plots.episode_rgb(ep, "SeparationEnv", "chosen by the caller")
 
     def close(self):
-        # BlueSky lives as long as the process; a later SeparationEnv in it reuses the simulation.
+        # BlueSky lives as long as the process; a SeparationEnv made after close() reuses the simulation.
         self._sim.release()
 
 

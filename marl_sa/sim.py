@@ -418,7 +418,8 @@ class Simulation:
         global _holder, _shared
         if _holder is not None:
             raise BlueSkyError(f"this process's BlueSky is held by {_holder}, and a process has one simulation: "
-                               "close that first, or make this one in another process")
+                               "close that first, or make this one in another process (several environments at "
+                               "once: marl_sa.vector.VectorEnv, one process each)")
         if hold is not None and _shared:
             raise BlueSkyError(f"{hold} needs this process's BlueSky to itself, but another simulation was made "
                                "in this process before (a SeparationEnv?); make it in a fresh process")

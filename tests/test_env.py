@@ -76,9 +76,12 @@ WORKDIR = ARGS["workdir"]
 _envs = {}
 
 def make_env(**config):
-    # One BlueSky per process: every SeparationEnv here shares it, one after the other (reset clears it).
+    # One BlueSky per process, one live SeparationEnv at a time: the last one is closed before another is made.
     key = repr(sorted(config.items()))
     if key not in _envs:
+        for env in _envs.values():
+            env.close()
+        _envs.clear()
         _envs[key] = SeparationEnv(EnvConfig(**config), seed=0, workdir=WORKDIR)
     return _envs[key]
 
@@ -181,11 +184,20 @@ def case_seeding():
     again = _episode_hash(env, 11, 300)
     b_short = _episode_hash(env, 11, 100)
     # The generator's own stream: a new env with the same seed replays the same sequence of episodes.
+    env.close()
+    _envs.clear()
     e1 = SeparationEnv(EnvConfig(), seed=7, workdir=WORKDIR)
     seq1 = [_episode_hash(e1, None, 40)["hash"] for _ in range(2)]
+    try:  # a second live env would step the same sky: refused
+        SeparationEnv(EnvConfig(), seed=7, workdir=WORKDIR)
+        second = None
+    except Exception as exc:
+        second = str(exc)
+    e1.close()
     e2 = SeparationEnv(EnvConfig(), seed=7, workdir=WORKDIR)
     seq2 = [_episode_hash(e2, None, 40)["hash"] for _ in range(2)]
-    return dict(a=a, again=again, other=b, a_short=b_short, seq1=seq1, seq2=seq2)
+    e2.close()
+    return dict(a=a, again=again, other=b, a_short=b_short, seq1=seq1, seq2=seq2, second=second)
 
 def case_bad_plan():
     env = make_env()
@@ -212,12 +224,16 @@ def case_api():
         ("small_plan", EnvConfig(plan=small, controller=ControllerConfig(eta_buffer_s=60.0)), 0),
         ("training_truncated", EnvConfig(max_episode_s=200.0), 3),
     ):
+        for other in _envs.values():
+            other.close()
+        _envs.clear()
         env = SeparationEnv(config, seed=seed, workdir=WORKDIR)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             parallel_api_test(env, num_cycles=2000)
         runs[name] = dict(warnings=sorted({str(w.message) for w in caught}), t=env._sim.time_s(),
                           possible=len(env.possible_agents))
+        env.close()
     return runs
 
 def case_render():
@@ -230,10 +246,12 @@ def case_render():
     for _ in range(60):
         env.step({a: 1 for a in env.agents})
     img = env.render()
+    env.close()
     quiet = SeparationEnv(EnvConfig(), seed=0, workdir=WORKDIR)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         none = quiet.render()
+    quiet.close()
     try:
         SeparationEnv(render_mode="human", workdir=WORKDIR)
         bad = None
@@ -402,6 +420,8 @@ def test_reset_with_a_seed_replays_the_episode(cases):
     assert out["a_short"]["hash"] != a["hash"]  # the hash covers the steps, not only the plan
     assert out["seq1"] == out["seq2"], "a new env with the same seed replays the same episodes"
     assert out["seq1"][0] != out["seq1"][1], "its episodes differ from one another"
+    # A second live env in the process is refused, and says how to run several.
+    assert out["second"] and "held by a SeparationEnv" in out["second"] and "VectorEnv" in out["second"]
 
 
 def test_a_plan_outside_possible_agents_is_refused(cases):

@@ -45,7 +45,7 @@ def rule(cs, t):
 
 arrays = {}
 for k, seed in enumerate(ARGS["seeds"]):
-    # One BlueSky for both: each env is reset (with its seed) before use, which clears the simulation.
+    # One BlueSky for both, one after the other: each env is reset (with its seed), which clears the sky.
     env = SeparationEnv(EnvConfig(max_episode_s=ARGS["max_episode_s"]), seed=seed, workdir=ARGS["workdir"])
     obs, _ = env.reset(seed=seed)
     episode = 0
@@ -74,6 +74,7 @@ for k, seed in enumerate(ARGS["seeds"]):
             obs, _ = env.reset()
             episode += 1
         record(t + 1, obs, extra)
+    env.close()  # one live SeparationEnv per process: the next seed's env after this one
 np.savez(ARGS["out"], **arrays)
 emit(dict(ok=True))
 '''
@@ -415,7 +416,8 @@ if __name__ == "__main__":
     except WorkerError as exc:
         refused_after = str(exc)
     again.close()
-    SeparationEnv(config, seed=0, workdir=ARGS["workdir"])  # this process's BlueSky is now shared
+    from marl_sa import sim
+    sim.Simulation(ARGS["workdir"], plugins=())  # shared from now on, as an evaluation worker's is
     after_shared = refused(lambda: VectorEnv(2, seed=1, config=config, workdir=ARGS["workdir"], in_process=True))
     np.savez(ARGS["out"], **arrays)
     emit(dict(n_pids=n_pids, while_held=while_held, failure=failure, refused_after=refused_after,
