@@ -829,6 +829,12 @@ def _check_fast(jobs: list[tuple[Policy, Scenario, dict]], args) -> None:
             raise UsageError(f"--backend fast: {err}") from None
 
 
+def _full(value) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    return repr(float(value)) if isinstance(value, float | np.floating) else str(value)
+
+
 def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows_file, echo, args, n_workers: int,
               workdir: Path, out: Path) -> bool:
     """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed."""
@@ -856,7 +862,8 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
         def finished(k: int, metrics: dict, group=group) -> None:
             p, s, job = group[k]
             limit = job["time_limit_s"]
-            result = {"metrics": {c: _fmt(metrics.get(c)) for c in METRIC_COLUMNS}, "wall_s": 0.0, "warnings": [],
+            # Full precision, as the plugin's METRICS file writes them: the cross-check compares the numbers.
+            result = {"metrics": {c: _full(metrics.get(c)) for c in METRIC_COLUMNS}, "wall_s": 0.0, "warnings": [],
                       "ended": "time_limit" if metrics["sim_time_s"] >= limit else "all_gone"}
             row = _episode_row(p, s, job, result, "ok")
             fast_rows.append((row, group[k]))
