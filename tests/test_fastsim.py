@@ -1,16 +1,21 @@
-"""The batched training backend, marl_sa.fastsim: against BlueSky, against the shared controller, and alone.
+"""The batched backend, marl_sa.fastsim: against BlueSky, against the shared controller, and alone.
 
 Against BlueSky (slow): the same plan and the same advisories fly in `SeparationEnv` on BlueSky (in a
-subprocess, conftest's ``run_bluesky``) and in `FastVectorEnv`; every step's positions, CAS, headings,
-rewards, flags, features, removals (cause and second), LoS events and the episode's metrics are compared,
-and one EC35 is flown through large speed-target changes in both. The bounds asserted, and why they are
-enough, are at ``POS_TOL_M`` and below; what was measured is printed (``pytest -s``).
+subprocess of its own, conftest's ``run_python``) and in `FastVectorEnv`; every step's positions, CAS, headings,
+rewards, flags, active waypoints, features, removals (cause and second), LoS events and the episode's
+metrics are compared: random traffic of the training sector and of cases a, b and c (their routes through a
+merge point, a crossing or an interior waypoint, fly-by turns and all), constructed training-sector events,
+constructed case (c) turns (a 175 deg reversal, a waypoint passed in the first step, a hover mid-turn), and one
+EC35 flown through large speed-target changes. The bounds asserted, and why they are enough, are at
+``POS_TOL_M`` and below; what was measured is printed (``pytest -s``).
 
 Against the shared controller (fast): ``FastVectorEnv(reference=True)`` runs `Controller.update` per
-environment and second, as env.py does; the batched default must give the same bits for every output.
+environment and second, as env.py does; the batched default must give the same bits for every output, on the
+training sector and on a plan queue of every case side by side.
 
 Alone (fast): interface, shapes and masks, seeding, plans drawn as the BlueSky env draws them, episodes that
-end and restart, each removal rule, and the EC35 speed response measured in BlueSky 1.1.1.
+end and restart, each removal rule, the plan queue, refusals, and the EC35 speed response and fly-by turns
+measured in BlueSky 1.1.1.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from marl_sa.env import EnvConfig
 from marl_sa.fastsim import FastVectorEnv
 from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 from marl_sa.vector import Batch, WorkerError
+from tests.conftest import run_python
 
 CAUSES = ("nmac", "destination", "eta", "stopped_in_los")
 
@@ -112,7 +118,14 @@ def plan_from_json(d) -> airspace.EpisodePlan:
                                 routes=tuple(np.array(r) for r in d["routes"]), flights=flights)
 
 
+# A process of its own for the BlueSky side: the SeparationEnv must be the first simulation of its process.
 FLY_ENV = r'''
+import json, sys, time
+import numpy as np
+ARGS = json.loads(sys.argv[1])
+_RESULT = {}
+def emit(**values):
+    _RESULT.update(values)
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import EnvConfig, SeparationEnv
 from marl_sa import airspace
@@ -143,8 +156,10 @@ while len(rec.steps) < ARGS["max_steps"]:
         break
     rec.state(env._sim.snapshot())
     rec.features(out.tick.callsigns, out.tick.ownship, out.tick.intruders, out.tick.mask)
+env.close()
 np.savez(ARGS["out"] + "/bluesky.npz", **rec.arrays())
 emit(episode=episode, wall_s=time.perf_counter() - t_wall)
+print("RESULT " + json.dumps(_RESULT, default=float))
 '''
 
 
@@ -191,16 +206,17 @@ def first_seen(states) -> dict[int, float]:
     return seen
 
 
-def compare_with_bluesky(run_bluesky, tmp_path, seed, controller, plan=None, table=None, max_steps=4000,
+def compare_with_bluesky(bluesky_workdir, tmp_path, seed, controller, plan=None, table=None, max_steps=4000,
                          case="training"):
     """Fly worker 0 of ``seed`` (or ``plan``) of ``case`` with the advisories ``table`` on both sides; assert the
     bounds."""
     worker_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
     table = action_table(3, 20000) if table is None else table
     np.save(tmp_path / "table.npy", table)
-    bs = run_bluesky(FLY_ENV, plugins=(), timeout_s=900, worker_seed=worker_seed, controller=controller,
-                     plan=plan_to_json(plan) if plan is not None else None, table=str(tmp_path / "table.npy"),
-                     max_steps=max_steps, case=case)
+    bs = run_python(FLY_ENV, cwd=tmp_path, timeout_s=900, args=dict(
+        workdir=str(bluesky_workdir), out=str(tmp_path), worker_seed=worker_seed, controller=controller,
+        plan=plan_to_json(plan) if plan is not None else None, table=str(tmp_path / "table.npy"),
+        max_steps=max_steps, case=case))
     ref = dict(np.load(tmp_path / "bluesky.npz"))
     fast, episode, fast_plan = fly_fast(worker_seed, seed, controller, plan, table, max_steps, case)
 
@@ -306,8 +322,8 @@ TURNS_REMOVALS = {0: (1009.0, "destination"), 1: (955.0, "destination"), 2: (618
 # --- against BlueSky (slow) ------------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("seed, eta_buffer_s", [(10, 1200.0), (24, 120.0)])
-def test_random_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, seed, eta_buffer_s):
-    out = compare_with_bluesky(run_bluesky, tmp_path, seed, dict(eta_buffer_s=eta_buffer_s), max_steps=9000)
+def test_random_traffic_flies_as_in_bluesky(bluesky_workdir, tmp_path, seed, eta_buffer_s):
+    out = compare_with_bluesky(bluesky_workdir, tmp_path, seed, dict(eta_buffer_s=eta_buffer_s), max_steps=9000)
     assert len(out["fast"]["steps"]) >= 1000 and (out["fast"]["states"][:, 1] == 1000.0).any()
     assert len(set(out["fast"]["states"][:, 2])) >= 3, "a plan with traffic"
     assert out["causes"], "aircraft left the sky"
@@ -319,10 +335,10 @@ def test_random_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, seed, eta_buf
     ("b", 0, {}),
     ("c", 1, dict(remove_stopped_in_los=True)),
 ])
-def test_case_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, case, seed, controller):
+def test_case_traffic_flies_as_in_bluesky(bluesky_workdir, tmp_path, case, seed, controller):
     """A random episode of each evaluation case (the worker seed's first plan, as SeparationEnv draws it) with
     random advisories: every aircraft's route flown through its waypoint, fly-by turns and all."""
-    out = compare_with_bluesky(run_bluesky, tmp_path, seed, controller, max_steps=9000, case=case)
+    out = compare_with_bluesky(bluesky_workdir, tmp_path, seed, controller, max_steps=9000, case=case)
     states = out["fast"]["states"]
     assert out["plan"].case == case and out["episode"] is not None, "a whole episode"
     switched = {int(c) for c in states[states[:, 10] == 1, 2]}
@@ -332,8 +348,8 @@ def test_case_traffic_flies_as_in_bluesky(run_bluesky, tmp_path, case, seed, con
 
 
 @pytest.mark.slow
-def test_constructed_turns_fly_as_in_bluesky(run_bluesky, tmp_path):
-    out = compare_with_bluesky(run_bluesky, tmp_path, 0, TURNS_CONTROLLER, plan=turns_plan(), table=turns_table(),
+def test_constructed_turns_fly_as_in_bluesky(bluesky_workdir, tmp_path):
+    out = compare_with_bluesky(bluesky_workdir, tmp_path, 0, TURNS_CONTROLLER, plan=turns_plan(), table=turns_table(),
                                max_steps=8000, case="c")
     states = out["ref"]["states"]
     switch = {int(c): float(states[(states[:, 2] == c) & (states[:, 10] == 1), 1].min()) for c in set(states[:, 2])
@@ -344,8 +360,8 @@ def test_constructed_turns_fly_as_in_bluesky(run_bluesky, tmp_path):
 
 
 @pytest.mark.slow
-def test_constructed_events_fly_as_in_bluesky(run_bluesky, tmp_path):
-    out = compare_with_bluesky(run_bluesky, tmp_path, 0, dict(eta_buffer_s=60.0), plan=crossing_plan(),
+def test_constructed_events_fly_as_in_bluesky(bluesky_workdir, tmp_path):
+    out = compare_with_bluesky(bluesky_workdir, tmp_path, 0, dict(eta_buffer_s=60.0), plan=crossing_plan(),
                                table=crossing_table(), max_steps=8000)
     removals = {int(c): (t, CAUSES[int(k)]) for t, c, k in out["fast"]["removals"]}
     assert removals[0][1] == removals[1][1] == "nmac" and removals[0][0] == removals[1][0]
