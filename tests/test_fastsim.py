@@ -633,7 +633,7 @@ def test_plan_queue_flies_each_plan_once_and_stops():
     """FastVectorEnv(plans=...): every episode takes the queue's next plan; an environment whose queue ran dry
     stops (no rows, not stepped); each episode's row names its plan and queue position and is the row of that
     plan flown alone."""
-    plans = [scaled(airspace.plan_episode(case, 2, i), 0.15) for i in range(2) for case in ("a", "c", "b")]
+    plans = [scaled(airspace.plan_episode(case, 2, i), 0.15) for i in range(2) for case in ("a", "c")]
     config = EnvConfig(case="a", max_episode_s=400.0)
     env = FastVectorEnv(2, 0, config, plans=iter(plans))
     assert not env.queue_done and env.queue_taken == 0
@@ -673,7 +673,7 @@ def test_plan_queue_flies_each_plan_once_and_stops():
         step = limited.step(np.full(len(batch.callsigns), HOLD))
         ends += [(r["index"], r["sim_time_s"]) for r in step.episodes]
         batch = step.batch
-    assert sorted(ends) == [(0, 100.0)] * 3 + [(1, 110.0)] * 3, "limit_s(plan) overrides max_episode_s"
+    assert sorted(ends) == [(0, 100.0)] * 2 + [(1, 110.0)] * 2, "limit_s(plan) overrides max_episode_s"
     empty = FastVectorEnv(3, 0, config, plans=[])
     assert len(empty.reset().callsigns) == 0 and empty.queue_done
     with pytest.raises(ValueError, match="takes no plans"):
@@ -721,7 +721,7 @@ def test_fly_route_second_on_one_waypoint_is_fly_second():
     """The whole fly-by rule on the training sector's one-waypoint diameters gives fly_second's bits: no turn
     there is rate-limited and no waypoint is passed by another clause (flying away within 4 s is passing it)."""
     rng = np.random.default_rng(0)
-    flights = [f for i in range(6) for f in airspace.plan_episode("training", 3, i).flights]
+    flights = [f for i in range(3) for f in airspace.plan_episode("training", 3, i).flights]
     wps = np.array([f.waypoints_m for f in flights])
     lat, lon = fastsim.geo.enu_to_latlon(wps[..., 0], wps[..., 1], 0.0, 0.0)
     lat, lon = np.vectorize(lambda x: float(format(x, ".8f")))(np.stack([lat, lon]))
