@@ -852,6 +852,7 @@ def _fast_and_bluesky(tmp_path, bluesky_workdir, policies, cases, episodes, cros
     return code, E.read_rows(out / "episodes.csv")
 
 
+@pytest.mark.slow
 def test_fast_backend_rows_and_a_bluesky_crosscheck_that_agrees(tmp_path, bluesky_workdir, capsys):
     code, rows = _fast_and_bluesky(tmp_path, bluesky_workdir, ["none"], "a", 3, 1)
     said = capsys.readouterr()

@@ -177,6 +177,7 @@ def busiest(plans):
     return max(plans, key=lambda p: (len(p.flights), -p.index))
 
 
+@pytest.mark.slow
 def test_committed_scenarios_fly_in_bluesky(tmp_path):
     plans = committed_plans(shortest_with_two_or_more)
     results, init_s = fly(tmp_path, plans)

@@ -335,6 +335,7 @@ def test_booleans_and_zero_coefficients_parse():
     assert args.ppo.norm_adv is False and args.ppo.clip_vloss is True and args.ppo.lr == 0.0
 
 
+@pytest.mark.slow
 def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_arguments(tmp_path):
     out = tmp_path / "run"
     base = ("--backend", "fast", "--updates", "1", "--seed", "5")

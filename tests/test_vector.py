@@ -426,6 +426,7 @@ if __name__ == "__main__":
 '''
 
 
+@pytest.mark.slow
 def test_in_process_environment_gives_the_same_batches(tmp_path, workdir):
     """Environment 0 in the parent (``in_process``) steps the same streams as a worker would: batches,
     rewards, flags and final rows equal to a workers-only VectorEnv's. The parent's BlueSky is held while it
