@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -349,6 +350,30 @@ def route_remaining_m(lat_deg, lon_deg, wplat_deg, wplon_deg, iactwp, n_wp):
     return first + rest
 
 
+def _stereographic(lat, lon, lat0, lon0):
+    dlon = lon - lon0
+    cos_lat = np.cos(lat)
+    denom = np.maximum(1.0 + np.sin(lat0) * np.sin(lat) + np.cos(lat0) * cos_lat * np.cos(dlon), 1e-12)
+    k = 2.0 * EARTH_RADIUS_M / denom
+    return k * cos_lat * np.sin(dlon), k * (np.cos(lat0) * np.sin(lat) - np.sin(lat0) * cos_lat * np.cos(dlon))
+
+
+def plugin_view(lat_deg, lon_deg, vel_mps, hdg_deg, lat0_deg, lon0_deg):
+    """The MARLSA plugin's local view (marl_sa.advisor.local_view's arithmetic, per aircraft here): positions on a
+    stereographic projection about (lat0, lon0), velocities and headings turned by each aircraft's grid
+    convergence. Returns (pos (N, 2), vel (N, 2), heading (N,))."""
+    lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    east, north = _stereographic(lat, lon, lat0, lon0)
+    dlat = np.where(lat < np.radians(89.0), 1e-6, -1e-6)
+    e2, n2 = _stereographic(lat + dlat, lon, lat0, lon0)
+    theta = np.arctan2(np.sign(dlat) * (e2 - east), np.sign(dlat) * (n2 - north))
+    c, s = np.cos(theta), np.sin(theta)
+    ve, vn = vel_mps[:, 0], vel_mps[:, 1]
+    return (np.stack([east, north], axis=1), np.stack([ve * c + vn * s, vn * c - ve * s], axis=1),
+            (hdg_deg + np.degrees(theta)) % 360.0)
+
+
 def _stack_float(value: float, fmt: str) -> float:
     """The number BlueSky reads back from a stack command that wrote ``value`` with ``fmt``."""
     return float(format(value, fmt))
@@ -376,7 +401,7 @@ class FastVectorEnv:
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
                  step_timeout_s: float = 300.0, *, reference: bool = False,
                  plans: Iterable[airspace.EpisodePlan] | None = None,
-                 limit_s: Callable[[airspace.EpisodePlan], float] | None = None):
+                 limit_s: Callable[[airspace.EpisodePlan], float] | None = None, plugin_replay: bool = False):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.config = config or EnvConfig()
@@ -389,7 +414,7 @@ class FastVectorEnv:
         ref = metrics.EpisodeMetrics()  # the event definitions of the controller's metrics
         self._m_radii = (ref.r_pz_m, ref.r_nmac_m, ref.h_pz_m, ref.h_nmac_m)
         self._m_tol_mps = ref.adherence_tol_mps
-        self.n_slots = n_s = airspace.MAX_AIRCRAFT["training"]
+        self.n_slots = n_s = airspace.MAX_AIRCRAFT[self.config.case]
         shape = (n_envs, n_s)
 
         def f8(fill=0.0):
@@ -436,6 +461,11 @@ class FastVectorEnv:
         self._time = np.zeros(n_envs)
         self._limit = np.zeros(n_envs)
         self._limit_of = limit_s
+        # plugin_replay: what the MARLSA plugin sees replaying the plan's .scn file (evaluation's BlueSky path): its
+        # local view about the mean position of the first tick's aircraft, and every flight created at its time.
+        self.plugin_replay = plugin_replay
+        self._view_centre = np.full((n_envs, 2), np.nan)
+        self._view_vel, self._view_hdg = np.zeros((n_envs * n_s, 2)), np.zeros(n_envs * n_s)
         self._episode = np.zeros(n_envs, dtype=np.int64)
         self._rngs = [np.random.default_rng(sd) for sd in self.seeds]
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
@@ -646,6 +676,7 @@ class FastVectorEnv:
         self._m_density[k] = 0
         self._m_removed[k] = 0
         self._m_nmac_pairs[k] = set()
+        self._view_centre[k] = np.nan
         self._controllers[k].reset()
         self._slot_by_cs[k] = {}
         self._ticks[k] = self._ref_snap[k] = None
@@ -715,7 +746,8 @@ class FastVectorEnv:
             if due.any():
                 for k in todo[due].tolist():
                     in_sky = k * self.n_slots + np.flatnonzero(self._active[k])
-                    self._spawn(k, np.flatnonzero(self._due(k)), self._pos[in_sky])
+                    self._spawn(k, np.flatnonzero(self._due(k)),
+                                _NOWHERE if self.plugin_replay else self._pos[in_sky])
             self._fly(sub)
             self._time[sub] += DT_S
             self._tick(sub, todo, with_reward)
@@ -844,15 +876,19 @@ class FastVectorEnv:
         flat = np.flatnonzero(act) if envs.size == self.n_envs else (envs[:, None] * n_s + np.arange(n_s))[act]
         env_of = flat // n_s
         cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
-        clat, clon = self._centre or (self._clat.ravel()[env_of], self._clon.ravel()[env_of])
-        east, north = geo.latlon_to_enu(self._lat.ravel()[flat], self._lon.ravel()[flat], clat, clon)
-        pos = np.stack([east, north], axis=1)
+        lat, lon = self._lat.ravel()[flat], self._lon.ravel()[flat]
+        if self.plugin_replay:
+            pos, vel = self._view(sub, flat, env_of, lat, lon)
+        else:
+            clat, clon = self._centre or (self._clat.ravel()[env_of], self._clon.ravel()[env_of])
+            east, north = geo.latlon_to_enu(lat, lon, clat, clon)
+            pos, vel = np.stack([east, north], axis=1), self._vel[flat]
         self._pos[flat] = pos
         alt = self._alt.ravel()[flat]
 
         # The geometry once for metrics, reward and the next batch's features, as the controller shares it;
         # each environment's own pairs only.
-        pairs = metrics.pairwise_groups(pos, self._vel[flat], alt, env_of)
+        pairs = metrics.pairwise_groups(pos, vel, alt, env_of)
         # EpisodeMetrics.update, summed per environment.
         los, nmac = pairs.separation_masks(*self._m_radii, alt)
         n = act.sum(axis=1)
@@ -903,18 +939,35 @@ class FastVectorEnv:
         if envs.size == self.n_envs:
             self._geometry = (np.delete(flat, gone), pairs.subset(cause == 0)) if gone.size else (flat, pairs)
 
+    def _view(self, sub, flat: np.ndarray, env_of: np.ndarray, lat: np.ndarray, lon: np.ndarray):
+        """The plugin's local view of the aircraft ``flat`` (positions, velocities; headings into _view_hdg).
+        Its centre is fixed at an episode's first tick with aircraft: their mean position (sim.snapshot's)."""
+        unset = np.flatnonzero(np.isnan(self._view_centre[sub][:, 0]))
+        if unset.size:
+            envs = self._all[sub][unset]
+            for k in envs[self._active[envs].any(axis=1)].tolist():
+                slots = np.flatnonzero(self._active[k])
+                self._view_centre[k] = float(self._lat[k, slots].mean()), float(self._lon[k, slots].mean())
+        centre = self._view_centre[env_of]
+        pos, vel, self._view_hdg[flat] = plugin_view(lat, lon, self._vel[flat], self._hdg.ravel()[flat],
+                                                     centre[:, 0], centre[:, 1])
+        self._view_vel[flat] = vel
+        return pos, vel
+
     def _first_seen(self, sub, new: np.ndarray) -> None:
-        """The controller's record of an aircraft: desired CAS = CAS now; the deadline from the route left."""
+        """The controller's record of an aircraft: desired CAS = CAS now (the plugin: the CAS it was created with,
+        its selected speed until its first advisory); the deadline from the route left."""
         cas, tas = self._cas[sub], self._tas[sub]
+        desired = self._selspd[sub] if self.plugin_replay else cas
         if self._any_routed:
             length_m = route_remaining_m(self._lat[sub], self._lon[sub], self._route[0][sub], self._route[1][sub],
                                          self._iact[sub], self._nwp[sub])
         else:  # one waypoint each: route_remaining_m's first leg alone, the same bits
             length_m = _remaining_m(self._wplat[sub], self._wplon[sub], self._lat[sub], self._lon[sub])
         ratio = np.where(cas > 1.0, tas / np.where(cas > 1.0, cas, 1.0), 1.0)
-        deadline = (self._time[sub][:, None] + length_m / np.maximum(cas * ratio, 1.0)
+        deadline = (self._time[sub][:, None] + length_m / np.maximum(desired * ratio, 1.0)
                     + self.config.controller.eta_buffer_s)
-        self._desired[sub] = np.where(new, cas, self._desired[sub])
+        self._desired[sub] = np.where(new, desired, self._desired[sub])
         self._deadline[sub] = np.where(new, deadline, self._deadline[sub])
         self._seen[sub] |= new
         # LNAV is on from the spawn until the waypoint, so "LNAV seen on" is decided in the first tick.
@@ -946,14 +999,25 @@ class FastVectorEnv:
             due = self._due(k)
             if due.any():
                 snap, removed = self._ref_snap[k], self._ref_removed[k]  # env.py's _sky_positions_m
-                if snap is None or snap.n == 0:
-                    occupied = np.zeros((0, 2))
+                if snap is None or snap.n == 0 or self.plugin_replay:
+                    occupied = _NOWHERE
                 else:
                     occupied = snap.pos_m[[cs not in removed for cs in snap.callsigns]]
+                created = int(self._n_created[k])
                 self._spawn(k, np.flatnonzero(due), occupied)
+                if self.plugin_replay:  # the plugin's create hook: desired CAS = the CAS of CRE
+                    for s in range(created, int(self._n_created[k])):
+                        controller.register(self._cs[k * self.n_slots + s], float(self._selspd[k, s]))
             self._fly(sub)
             self._time[sub] += DT_S
             snap = self.snapshot(k)
+            if self.plugin_replay and snap.n:  # advisor.Host._tick: its centre, then its local view
+                if np.isnan(self._view_centre[k, 0]):
+                    self._view_centre[k] = float(snap.lat_deg.mean()), float(snap.lon_deg.mean())
+                pos, vel, hdg = plugin_view(snap.lat_deg, snap.lon_deg, snap.vel_mps, snap.heading_deg,
+                                            *self._view_centre[k])
+                snap = replace(snap, pos_m=pos, vel_mps=vel, heading_deg=hdg, centre_lat_deg=self._view_centre[k, 0],
+                               centre_lon_deg=self._view_centre[k, 1])
             tick = controller.update(snap, with_reward=True, route_remaining_m=lambda cs: self.route_remaining_m(k, cs))
             for cs, cause in tick.removed.items():
                 s = self._slot_by_cs[k][cs]
@@ -1001,11 +1065,12 @@ class FastVectorEnv:
         if self._geometry is not None and np.array_equal(self._geometry[0], flat):
             pairs = self._geometry[1]
         else:  # environments that started an episode since the last tick of them all: their positions now
-            pairs = metrics.pairwise_groups(self._pos[flat], self._vel[flat], self._alt.ravel()[flat],
-                                            flat // self.n_slots)
+            vel = self._view_vel if self.plugin_replay else self._vel
+            pairs = metrics.pairwise_groups(self._pos[flat], vel[flat], self._alt.ravel()[flat], flat // self.n_slots)
         cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
+        hdg = self._view_hdg if self.plugin_replay else self._hdg.ravel()
         obs = features.observe_pairs(
-            pairs, self._hdg.ravel()[flat], features.ownship_columns(cas, cas - desired), ccfg.max_range_m,
+            pairs, hdg[flat], features.ownship_columns(cas, cas - desired), ccfg.max_range_m,
             ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt.ravel()[flat], max_vertical_m=ccfg.max_vertical_m,
         )
         return flat, obs.ownship, obs.intruders, obs.mask
@@ -1026,6 +1091,9 @@ class FastVectorEnv:
             mask[row:row + n, :kk] = t.mask
             row += n
         return ownship, intruders, mask
+
+
+_NOWHERE = np.zeros((0, 2))  # no aircraft in the sky to keep a spawn point clear of
 
 
 def _empty_batch() -> Batch:

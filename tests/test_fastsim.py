@@ -373,6 +373,136 @@ def test_constructed_events_fly_as_in_bluesky(bluesky_workdir, tmp_path):
     assert seen[4] == removals[2][0] + 1.0
 
 
+# The evaluation's BlueSky path: the plan's commands fed to the stack at their times, the MARLSA plugin advising
+# (a table of advisories, or a policy loaded with MARLSA POLICY), until every command is issued and the sky is empty.
+REPLAY = r'''
+from marl_sa import airspace
+''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
+plan = plan_from_json(ARGS["plan"])
+start()
+HOST.cfg = ControllerConfig(**ARGS["controller"])
+if ARGS["policy"]:
+    said = command("MARLSA POLICY " + ARGS["policy"])
+    assert "keeping policy" not in said, said
+else:
+    table = np.load(ARGS["table"])
+
+    class Table(advisor.Advisor):
+        name = "table"
+
+        def actions(self, tick):
+            return table[[int(cs[2:]) for cs in tick.callsigns], int(tick.time_s)]
+
+    HOST.advisor = Table()
+HOST.enabled = True
+HOST.reset()
+rec = Recorder()
+update = HOST.controller.update
+def logged(snap, **kw):
+    tick = update(snap, **kw)
+    for cs, cause in tick.removed.items():
+        rec.removal(tick.time_s, cs, cause)
+    if tick.callsigns:
+        rec.features(tick.callsigns, tick.ownship, tick.intruders, tick.mask)
+    return tick
+HOST.controller.update = logged
+cmds = [(f.spawn_time_s, c) for f in plan.flights for c in airspace.flight_commands(plan, f)]
+i, t_wall = 0, time.perf_counter()
+while True:
+    while i < len(cmds) and cmds[i][0] <= SIM.time_s():
+        sim.stack(cmds[i][1])
+        i += 1
+    SIM.step()
+    snap = sim.snapshot(plan.centre_lat_deg, plan.centre_lon_deg)
+    rec.state(snap)
+    rec.steps.append(snap.time_s)
+    if i == len(cmds) and snap.n == 0:
+        break
+np.savez(ARGS["out"] + "/bluesky.npz", **rec.arrays())
+emit(episode=HOST.controller.summary(), wall_s=time.perf_counter() - t_wall)
+'''
+
+
+def replay_fast(plan, controller, table=None, policy=None):
+    """The fast side of REPLAY: FastVectorEnv(plugin_replay=True) with the same advisories."""
+    env = FastVectorEnv(1, 0, EnvConfig(case=plan.case, controller=ControllerConfig(**controller)), plans=[plan],
+                        plugin_replay=True)
+    model = checkpoint_policy(policy) if policy else None
+    rec = Recorder()
+    batch = env.reset()
+    while True:
+        rec.state(env.snapshot(0))
+        if len(batch.callsigns):
+            rec.features(batch.callsigns, batch.ownship, batch.intruders, batch.mask)
+        if model is not None:
+            from marl_sa.policy import policy_actions
+            actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask, deterministic=True)
+        else:
+            actions = table[[int(cs[2:]) for cs in batch.callsigns], int(env.time_s[0])]
+        out = env.step(actions)
+        for _, cs, cause, t_s in env.removals:
+            rec.removal(t_s, cs, cause)
+        if out.episodes:
+            drop = ("env", "env_seed", "episode", "case", "seed", "index", "queue_index")
+            return rec.arrays(), {k: v for k, v in out.episodes[0].items() if k not in drop}
+        batch = out.batch
+
+
+def checkpoint_policy(path):
+    from marl_sa.checkpoint import load_policy
+
+    return load_policy(path)[0].eval()
+
+
+def compare_with_plugin(run_bluesky, tmp_path, plan, controller, table=None, policy=None):
+    """Replay ``plan`` through the MARLSA plugin in BlueSky and in FastVectorEnv(plugin_replay=True): positions,
+    features, removals and the episode's metrics."""
+    if table is not None:
+        np.save(tmp_path / "table.npy", table)
+    bs = run_bluesky(REPLAY, timeout_s=1500, plan=plan_to_json(plan), controller=controller,
+                     table=str(tmp_path / "table.npy"), policy=policy)
+    ref = dict(np.load(tmp_path / "bluesky.npz"))
+    fast, episode = replay_fast(plan, controller, table, policy)
+    # BlueSky's states are every second's; the fast side's the seconds with aircraft (it skips empty sky)
+    for key in ("states", "feats"):
+        assert fast[key].shape == ref[key].shape, key
+    states, feats = fast["states"], fast["feats"]
+    assert np.array_equal(states[:, [1, 2, 9, 10]], ref["states"][:, [1, 2, 9, 10]]), \
+        "aircraft, seconds, LNAV, waypoint"
+    assert np.array_equal(feats[:, 1], ref["feats"][:, 1])
+    d_pos = np.hypot(*(states[:, 3:5] - ref["states"][:, 3:5]).T)
+    d_feat = np.abs(feats[:, 2:] - ref["feats"][:, 2:])
+    print(f"\n{plan.case} {plan.seed} {plan.index}: {len(states)} aircraft-seconds, BlueSky {bs['wall_s']:.1f} s; "
+          f"max |d pos| {d_pos.max():.3g} m, |d feature| {d_feat.max():.3g}; episode {episode}")
+    assert d_pos.max() <= POS_TOL_M and d_feat.max() <= FEATURE_TOL
+    assert sorted(map(tuple, fast["removals"])) == sorted(map(tuple, ref["removals"]))
+    assert episode.keys() == bs["episode"].keys()
+    for key, value in episode.items():
+        assert value == pytest.approx(bs["episode"][key], rel=1e-12, abs=1e-12), key
+    return dict(fast=fast, ref=ref, episode=episode)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, index", [("a", 1), ("b", 0), ("c", 1)])
+def test_plugin_replay_flies_as_the_plugin_in_bluesky(run_bluesky, tmp_path, case, index):
+    """FastVectorEnv(plugin_replay=True) is the evaluation's BlueSky path: the plugin's local view (features,
+    LoS and NMACs on its stereographic projection), each flight created at its time stamp, the desired CAS
+    the created one; random advisories."""
+    controller = dict(remove_stopped_in_los=case in airspace.EARLY_TERMINATION_CASES)
+    out = compare_with_plugin(run_bluesky, tmp_path, airspace.plan_episode(case, 0, index), controller,
+                              table=action_table(3, 20000))
+    assert len(out["fast"]["removals"]) and out["episode"]["los_time_s"] > 0
+
+
+@pytest.mark.slow
+def test_shipped_policy_replays_as_in_the_plugin(run_bluesky, tmp_path):
+    """The shipped policy advising every second from what each side shows it, through the plugin in BlueSky and
+    in FastVectorEnv(plugin_replay=True): the same episode (a case (a) episode whose LoS seconds the sector
+    projection's view gets wrong by 4 s: a near-tie advisory flips)."""
+    policy = str(Path(__file__).resolve().parent.parent / "checkpoints" / "transformer-1" / "policy")
+    compare_with_plugin(run_bluesky, tmp_path, airspace.plan_episode("a", 0, 2), {}, policy=policy)
+
+
 @pytest.mark.slow
 def test_ec35_speed_response_matches_bluesky(run_bluesky):
     """One EC35 on a diameter, selected CAS stepped far up and down (past the 3.5 m/s^2 limit), to hover,
@@ -551,13 +681,16 @@ def run_queue(env: FastVectorEnv, n_steps: int, p_decrease: float = 0.4, seed: i
     return out
 
 
-def test_batched_routes_are_the_shared_controller():
+@pytest.mark.parametrize("plugin_replay", [False, True])
+def test_batched_routes_are_the_shared_controller(plugin_replay):
     """Cases a, b, c and the training sector in one FastVectorEnv (a plan queue): the batched path gives the
-    shared Controller's bits, every removal rule firing, fly-by turns on and off the merge point."""
+    shared Controller's bits, every removal rule firing, fly-by turns on and off the merge point; as env.py
+    runs it, and as the plugin does (its local view, desired CAS and spawns)."""
     config = EnvConfig(case="a", controller=ControllerConfig(remove_stopped_in_los=True, eta_buffer_s=0.0))
-    env = FastVectorEnv(3, 7, config, plans=mixed_queue())
+    env = FastVectorEnv(3, 7, config, plans=mixed_queue(), plugin_replay=plugin_replay)
     fast = run_queue(env, 1200)
-    ref = run_queue(FastVectorEnv(3, 7, config, plans=mixed_queue(), reference=True), 1200)
+    ref = run_queue(FastVectorEnv(3, 7, config, plans=mixed_queue(), reference=True, plugin_replay=plugin_replay),
+                    1200)
     assert same_batch(fast[0][0], ref[0][0])
     causes, cases = set(), set()
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
@@ -627,6 +760,43 @@ def test_interface_shapes_and_masks():
 
 def straight(cs="AC000", actype=fastsim.ACTYPE, wps=((-20, 0), (0, 0), (20, 0))):
     return airspace.Flight(cs, 0.0, np.array(wps, float) * NM_TO_M, 100 * KT_TO_MPS, actype=actype)
+
+
+def test_plugin_replay_sees_what_the_plugin_sees():
+    """plugin_replay=True: the features and separation events are computed on the plugin's local view
+    (advisor.local_view about the first tick's aircraft, bit for bit), and a flight is created at its time even
+    where an aircraft hovers at its entry (a .scn replay has no spawn clearance)."""
+    from marl_sa import advisor
+
+    env = FastVectorEnv(1, 0, EnvConfig(case="c"), plans=[scaled(airspace.plan_episode("c", 0, 3), 0.3)],
+                        plugin_replay=True)
+    batch, seen = env.reset(), 0
+    centre = tuple(env._view_centre[0])
+    while not env.queue_done:
+        snap = env.snapshot(0)
+        if snap.n:
+            view = advisor.local_view(snap, *centre)
+            flat = env._rows
+            assert np.array_equal(env._pos[flat], view.pos_m) and np.array_equal(env._view_hdg[flat], view.heading_deg)
+            assert np.array_equal(env._view_vel[flat], view.vel_mps)
+            seen += 1
+        batch = env.step(np.full(len(batch.callsigns), HOLD)).batch
+        assert env.queue_done or tuple(env._view_centre[0]) == centre, "one centre per episode"
+    assert seen > 300
+    spawned = {}
+    for plugin_replay in (False, True):
+        env = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0)),
+                            plugin_replay=plugin_replay)
+        batch, table, first = env.reset(plans=[crossing_plan()]), crossing_table(), {}
+        while True:
+            for cs in batch.callsigns:
+                first.setdefault(cs, env.time_s[0])
+            step = env.step(table[[int(cs[2:]) for cs in batch.callsigns], int(env.time_s[0])])
+            if step.episodes:
+                break
+            batch = step.batch
+        spawned[plugin_replay] = first["AC004"]
+    assert spawned[True] == 401.0 < spawned[False], "due at 400 s, created in the step to 401 s: no waiting"
 
 
 def test_plan_queue_flies_each_plan_once_and_stops():
