@@ -10,6 +10,15 @@ evaluation, ``plans=`` is a queue: every episode of every environment takes its 
 whose queue has run dry stops (`queue_done`); ``limit_s`` sets each plan's time limit, and the action
 NO_ADVISORY issues no speed command (the plugin's policy ``none``).
 
+Two semantics, both BlueSky's. By default an episode is what `SeparationEnv` (training) makes of a plan: positions
+on the sector's projection about the plan's centre, a spawn held while an aircraft is within 1 NM of its point,
+desired CAS = the CAS of the first tick. ``plugin_replay=True`` is what the evaluation's BlueSky path makes of
+the plan's .scn file, replayed through the MARLSA plugin: features, LoS and NMACs on the plugin's local view
+(`plugin_view`, advisor.local_view's stereographic projection about the mean position of the episode's first
+tick's aircraft, velocities and headings turned by grid convergence), every flight created at its time stamp,
+desired CAS = the CAS it was created with. The two differ by about 1e-5 of a distance (0.1 m at the 5 NM zone),
+enough to move a LoS second or flip a near-tie advisory now and then: compare like with like.
+
 What BlueSky 1.1.1 does for these flights, read in its source (traffic/autopilot.py, activewpdata.py,
 route.py, traffic.py, aporasas.py, tools/geo/src_cpp, OpenAP's perfoap.py) and measured on EC35s in detached
 BlueSky at DT 1 (tests/test_fastsim.py flies both side by side: positions within 4e-9 m, the same waypoint
@@ -395,7 +404,8 @@ class FastVectorEnv:
     finished episode's dict then also carries the plan's ``case``, ``seed`` and ``index`` and its
     ``queue_index`` (position in the queue); `queue_done` says when every plan's episode has ended, and
     `queue_taken` how many have started. ``limit_s(plan)``: each episode's time limit in seconds, instead of
-    ``config.max_episode_s`` (or the plan's expected duration + the ETA buffer + 1 h).
+    ``config.max_episode_s`` (or the plan's expected duration + the ETA buffer + 1 h). ``plugin_replay``: the
+    evaluation's BlueSky path (the module docstring), not SeparationEnv's.
     """
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
