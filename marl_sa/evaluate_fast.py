@@ -1,8 +1,9 @@
 """``python -m marl_sa.evaluate --backend fast``: the files of `marl_sa.scenarios` flown by `marl_sa.fastsim`.
 
 The fast backend flies every plan of `marl_sa.airspace` as BlueSky does (tests/test_fastsim.py holds it to
-BlueSky side by side), with the plugin's own per-second logic, so an episode here is the episode the BlueSky
-path replays, at a fraction of the cost: many episodes at once in one process, the policy's forward pass
+BlueSky side by side), here in its ``plugin_replay`` mode: as the MARLSA plugin sees a .scn file replayed
+(its local view for the features, every flight created at its time stamp), so an episode here is the episode
+the BlueSky path replays, at a fraction of the cost: many episodes at once in one process, the policy's forward pass
 batched across all of their aircraft. Only the simulator differs, so every run checks itself: a random
 sample of its episodes (`crosscheck_sample`) is replayed through the BlueSky path and must agree on every
 episode's NMACs, LoS seconds, adherence and removals by cause (`crosscheck_mismatches`).
@@ -57,7 +58,8 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     from marl_sa.policy import policy_actions
 
     config = EnvConfig(case=case, controller=ControllerConfig(remove_stopped_in_los=stop_in_los))
-    env = FastVectorEnv(max(1, min(envs_at_once, len(plans))), 0, config, plans=list(plans), limit_s=limit_s)
+    env = FastVectorEnv(max(1, min(envs_at_once, len(plans))), 0, config, plans=list(plans), limit_s=limit_s,
+                        plugin_replay=True)
     generator = torch.Generator().manual_seed(sample_seed) if sample_seed is not None else None
     rows: dict[int, dict] = {}
     t0 = time.perf_counter()

@@ -863,11 +863,6 @@ def test_fast_backend_rows_and_a_bluesky_crosscheck_that_agrees(tmp_path, bluesk
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "measured 2026-12-17: 3 of 8 sampled episodes of the shipped policy differ (a_0_2 LoS 151 vs 155 s; "
-    "adherence off by up to 0.003); policy none agrees. Suspected, not shown: the plugin computes features on its "
-    "stereographic local view about the first tick's aircraft, fastsim on the sector projection, and near-tie "
-    "advisories flip"))
 def test_fast_backend_agrees_with_bluesky_for_the_shipped_policy_on_every_case(tmp_path, bluesky_workdir, capsys):
     code, rows = _fast_and_bluesky(tmp_path, bluesky_workdir, ["tf=checkpoints/transformer-1", "none"], "a,b,c", 4, 8)
     said = capsys.readouterr()
