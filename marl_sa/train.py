@@ -201,7 +201,7 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last")
     p.add_argument("--backend", choices=BACKENDS, default=Args.backend,
                    help="bluesky: the real simulator, one process per env; fast: all envs in one "
-                        "NumPy program validated against BlueSky (marl_sa.fastsim). Evaluation always uses BlueSky")
+                        "NumPy program validated against BlueSky (marl_sa.fastsim), any case")
     p.add_argument("--case", choices=airspace.CASES, default=Args.case, help="airspace to train on")
     p.add_argument("--env-in-process", choices=("auto", "yes", "no"), default=Args.env_in_process,
                    help="bluesky backend: run environment 0 in this process instead of a worker (auto: when "
