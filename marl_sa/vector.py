@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, EnvConfig
+from marl_sa.procs import die_with_parent
 
 POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
 # Before blocking on its pipe, a worker polls it without blocking, yielding its core between polls, for up
@@ -129,27 +130,9 @@ class _Server:
         return out.rewards.tobytes(), flags, finished, final, self.episode, _pack(env.tick)
 
 
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with(parent_pid: int) -> None:
-    """Have the kernel SIGKILL this process when its parent dies (Linux), and end it now if that has happened.
-
-    The pipe's EOF ends a worker only once it reads the pipe: a worker still starting BlueSky (seconds), or
-    one inside a long step, outlives a killed parent without this."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):  # no prctl: the pipe's EOF still ends the worker
-        pass
-    if os.getppid() != parent_pid:  # the parent died before the request: no signal will come
-        os._exit(0)
-
-
 def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
-        _die_with(parent_pid)
+        die_with_parent(parent_pid)
     # Imported here: the parent needs no BlueSky, each child has its own.
     from marl_sa.env import SeparationEnv
 

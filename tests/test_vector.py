@@ -308,12 +308,12 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path, workdir):
 
 STOPPED_CHILD_SCRIPT = r'''
 import os, signal, sys, time
-from marl_sa.vector import _die_with
+from marl_sa.procs import die_with_parent
 parent = os.getpid()
 read, write = os.pipe()
 child = os.fork()
 if child == 0:
-    _die_with(parent)
+    die_with_parent(parent)
     os.write(write, b"x")
     os.kill(os.getpid(), signal.SIGSTOP)  # deaf from here on: no pipe read, no EOF noticed
     os._exit(0)
