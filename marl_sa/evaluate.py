@@ -55,6 +55,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait as wait_for
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -62,6 +63,9 @@ from tqdm import tqdm
 from marl_sa import airspace
 from marl_sa.procs import die_with_parent
 from marl_sa.scenarios import MAX_EPISODES, write_set
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -1079,6 +1083,8 @@ def evaluate(args) -> int:
 
 
 # --------------------------------------------------------------------------------------- summaries
+# The tables are pandas frames. pandas is imported where a table is made, not at the top of the module: a command
+# refused for its arguments or its --policy files is answered without waiting for it.
 
 
 def density_bins(case: str) -> tuple[tuple[float, str], ...]:
@@ -1096,22 +1102,6 @@ BIN_BASES = {"nominal": "the plan's nominal density (marl_sa files: most flights
                         "desired CAS)",
              "none": "the density policy none reached on the file",
              "own": "the policy's own density (a file with neither: its bins may differ between policies)"}
-
-
-def bin_densities(rows: Sequence[dict]) -> dict[tuple[str, str], tuple[int, str]]:
-    """{(case, scenario): (density, basis)} for the scenarios of ``rows`` that have a scenario-wide density."""
-    out: dict[tuple[str, str], tuple[int, str]] = {}
-    for r in rows:
-        key = (r["case"], r["scenario"])
-        if r.get("nominal_density", "") != "":
-            out[key] = (int(_float(r["nominal_density"])), "nominal")
-        elif r["policy"] == "none" and r["status"] == "ok" and out.get(key, (0, ""))[1] != "nominal":
-            out[key] = (int(_float(r["density"])), "none")
-    return out
-
-
-def _row_density(r: dict, scenario_wide: dict) -> tuple[int, str]:
-    return scenario_wide.get((r["case"], r["scenario"])) or (int(_float(r["density"])), "own")
 
 
 def _case_order(case: str) -> tuple:
@@ -1153,154 +1143,173 @@ def bootstrap_ci(groups: Sequence[Sequence[float]], rng: np.random.Generator,
     return float(lo), float(hi)
 
 
-def _stats(groups: Sequence[Sequence[float]], rng: np.random.Generator) -> tuple[float, float, float, float]:
-    """Mean, population std (the spread of the episodes and seeds evaluated) and the bootstrap interval."""
-    a = np.asarray([v for g in groups for v in g if not math.isnan(v)], dtype=float)
-    if a.size == 0:
-        return math.nan, math.nan, math.nan, math.nan
-    return (float(a.mean()), float(a.std()), *bootstrap_ci(groups, rng))
+METRICS = tuple(key for key, _ in SUMMARY_METRICS)
+CELL_COLUMNS = ("episodes", "seeds", "density_mean",
+                *(f"{key}_{s}" for key in METRICS for s in ("mean", "std", "ci_low", "ci_high")))
 
 
-def _by_seed(rows: Sequence[dict], key: str) -> list[list[float]]:
-    groups: dict[str, list[float]] = {}
-    for r in rows:
-        groups.setdefault(r.get("weights_seed", ""), []).append(_float(r[key]))
-    return list(groups.values())
+def episodes_frame(rows: Sequence[dict] | pd.DataFrame) -> pd.DataFrame:
+    """Rows of episodes.csv (dicts of its text, or a frame of them) as a frame of text in the columns of COLUMNS, in
+    their order; "" where a row, or a file of an older version, has no value."""
+    import pandas as pd
+
+    return pd.DataFrame(rows).reindex(columns=list(COLUMNS), fill_value="").fillna("")
 
 
-def summary_rows(rows: Sequence[dict], policies: Sequence[str] | None = None) -> tuple[list[dict], list[str]]:
-    """The table: one row per (case, density bin), a case Average, and Overall; columns per policy.
+def _numbers(frame: pd.DataFrame, columns: Iterable[str]) -> pd.DataFrame:
+    """``frame`` with ``columns`` as floats: NaN where a cell is empty or no number."""
+    import pandas as pd
 
-    Only ``ok`` episodes count. Bins by `bin_densities` (the basis column says which). Returns (rows, policy
-    order). Each row has ``environment``, ``case``, ``density``, ``basis`` and, per policy P, ``P/episodes``,
-    ``P/seeds``, ``P/density_mean`` (its own) and ``P/<metric>_mean``, ``_std``, ``_ci_low``, ``_ci_high``.
-    """
-    ok = [r for r in rows if r.get("status") == "ok"]
-    if policies is None:
-        policies = list(dict.fromkeys(r["policy"] for r in rows))
-    cases = sorted({r["case"] for r in ok}, key=_case_order)
-    wide = bin_densities(rows)
-    rng = np.random.default_rng(0)  # the same table from the same rows
+    return frame.assign(**{c: pd.to_numeric(frame[c], errors="coerce").astype(float) for c in columns})
 
-    def table_row(environment: str, case: str, density: str, sel: list[dict]) -> dict:
-        bases = sorted({_row_density(r, wide)[1] for r in sel}, key=list(BIN_BASES).index)
-        row = {"environment": environment, "case": case, "density": density, "basis": "+".join(bases)}
-        for p in policies:
-            mine = [r for r in sel if r["policy"] == p]
-            row[f"{p}/episodes"] = len(mine)
-            row[f"{p}/seeds"] = len({r.get("weights_seed", "") for r in mine})
-            own = [_float(r["density"]) for r in mine]
-            row[f"{p}/density_mean"] = float(np.mean(own)) if own else math.nan
-            for key, _ in SUMMARY_METRICS:
-                (row[f"{p}/{key}_mean"], row[f"{p}/{key}_std"], row[f"{p}/{key}_ci_low"],
-                 row[f"{p}/{key}_ci_high"]) = _stats(_by_seed(mine, key), rng)
-        return row
 
-    table = []
-    for case in cases:
-        env = ENVIRONMENT_LABELS.get(case, case)
-        of_case = [r for r in ok if r["case"] == case]
-        for _, label in density_bins(case):
-            sel = [r for r in of_case if density_bin(case, _row_density(r, wide)[0]) == label]
-            table.append(table_row(env, case, label, sel))
-        table.append(table_row(env, case, "Average", of_case))
-    table.append(table_row("Overall", "", "Average", ok))
-    return table, list(policies)
+def ok_episodes(frame: pd.DataFrame) -> pd.DataFrame:
+    """The ok episodes of an `episodes_frame`, their metrics as numbers (NaN where empty), each in its density bin.
+
+    ``bin_density`` is the scenario's: its plan's nominal density where a row of it has one, else the density
+    policy none reached on it, else the episode's own; ``basis`` says which (a key of BIN_BASES)."""
+    frame = _numbers(frame, ("density", "nominal_density", *METRICS))
+    ok = frame[frame.status == "ok"]
+    scenario = ["case", "scenario"]
+    nominal = frame.dropna(subset=["nominal_density"]).groupby(scenario).nominal_density.last()
+    of_none = ok[ok.policy == "none"].groupby(scenario).density.last()
+    ok = ok.join(nominal.rename("by_plan"), on=scenario).join(of_none.rename("by_none"), on=scenario)
+    ok["basis"] = np.select([ok.by_plan.notna(), ok.by_none.notna()], ["nominal", "none"], "own")
+    ok["bin_density"] = np.trunc(ok.by_plan.fillna(ok.by_none).fillna(ok.density))
+    ok["bin"] = [density_bin(c, d) for c, d in zip(ok.case, ok.bin_density, strict=True)]
+    return ok
+
+
+def _cell(episodes: pd.DataFrame, rng: np.random.Generator) -> dict:
+    """One policy's cell of the table: its episodes, weight seeds and own mean density, and per metric the mean,
+    the population std (the spread of the episodes and seeds evaluated) and the bootstrap interval (by seed)."""
+    cell = {"episodes": len(episodes), "seeds": episodes.weights_seed.nunique(),
+            "density_mean": episodes.density.mean()}
+    for key in METRICS:
+        values = episodes[key].dropna()
+        cell[f"{key}_mean"], cell[f"{key}_std"] = values.mean(), values.std(ddof=0)
+        by_seed = [g.to_numpy() for _, g in episodes[key].groupby(episodes.weights_seed, sort=False)]
+        cell[f"{key}_ci_low"], cell[f"{key}_ci_high"] = bootstrap_ci(by_seed, rng)
+    return cell
+
+
+def summary_table(ok: pd.DataFrame, policies: Sequence[str]) -> pd.DataFrame:
+    """The table of `ok_episodes`: one row per (case, density bin), a case Average, and Overall; columns
+    `summary_columns(policies)`: ``environment``, ``case``, ``density``, ``basis`` (of its episodes' bins, "+"
+    between several) and, per policy P, ``P/<cell column>`` (CELL_COLUMNS)."""
+    import pandas as pd
+
+    slots = []  # (environment, case, density bin, its episodes), in the table's order
+    for case in sorted(set(ok.case), key=_case_order):
+        env, of_case = ENVIRONMENT_LABELS.get(case, case), ok[ok.case == case]
+        slots += [(env, case, label, of_case[of_case.bin == label]) for _, label in density_bins(case)]
+        slots.append((env, case, "Average", of_case))
+    slots.append(("Overall", "", "Average", ok))
+    counted = pd.concat([episodes.assign(slot=k) for k, (*_, episodes) in enumerate(slots)])
+    counted["policy"] = pd.Categorical(counted.policy, categories=policies)
+    # One generator for the table, drawn from in its order (slot, then policy): the same rows, the same intervals.
+    rng = np.random.default_rng(0)
+    cells = {key: _cell(episodes, rng) for key, episodes in counted.groupby(["slot", "policy"], observed=True)}
+    every = pd.MultiIndex.from_product([range(len(slots)), policies], names=["slot", "policy"])
+    wide = pd.DataFrame.from_dict(cells, orient="index", columns=list(CELL_COLUMNS)).reindex(every).unstack("policy")
+    wide.columns = [f"{p}/{column}" for column, p in wide.columns]
+    counts = [f"{p}/{c}" for p in policies for c in ("episodes", "seeds")]
+    wide[counts] = wide[counts].fillna(0).astype(int)
+    table = pd.DataFrame([slot[:3] for slot in slots], columns=["environment", "case", "density"])
+    table["basis"] = ["+".join(sorted(set(episodes.basis), key=list(BIN_BASES).index)) for *_, episodes in slots]
+    return table.join(wide)[summary_columns(policies)]
 
 
 def summary_columns(policies: Sequence[str]) -> list[str]:
-    cols = ["environment", "case", "density", "basis"]
-    for p in policies:
-        cols += [f"{p}/episodes", f"{p}/seeds", f"{p}/density_mean"]
-        for key, _ in SUMMARY_METRICS:
-            cols += [f"{p}/{key}_{s}" for s in ("mean", "std", "ci_low", "ci_high")]
-    return cols
+    return ["environment", "case", "density", "basis", *(f"{p}/{c}" for p in policies for c in CELL_COLUMNS)]
 
 
 # The paper's number formats: NMACs and adherence to 3 decimals, LoS in whole seconds.
 METRIC_DECIMALS = {"nmacs": 3, "speed_adherence": 3, "los_time_s": 0}
 
 
-def _cell(mean: float, std: float, key: str = "nmacs") -> str:
+def _mean_std(mean: float, std: float, key: str = "nmacs") -> str:
     d = METRIC_DECIMALS[key]
     return "-" if math.isnan(mean) else f"{mean:.{d}f} ± {std:.{d}f}"
 
 
-def summary_markdown(table: list[dict], policies: Sequence[str], rows: Sequence[dict]) -> str:
-    failed = [r for r in rows if r.get("status") != "ok"]
-    ok = [r for r in rows if r.get("status") == "ok"]
-    wide = bin_densities(rows)
-    used = {}
-    for r in ok:
-        basis = _row_density(r, wide)[1]
-        used[basis] = used.get(basis, 0) + 1
-    seeds = {p: len({r.get("weights_seed", "") for r in ok if r["policy"] == p}) for p in policies}
+def summary_markdown(table: pd.DataFrame, policies: Sequence[str], ok: pd.DataFrame, failed: int) -> str:
+    """summary.md: `summary_table`'s means and stds in the layout of tab:model-safety, and how it was made from
+    ``ok`` (`ok_episodes`); ``failed`` episodes were left out."""
+    used = ok.groupby("basis", sort=False).size()
+    seeds = ok.groupby("policy").weights_seed.nunique().reindex(policies, fill_value=0)
+    pooled = bool((seeds > 1).any())
     lines = [
         "# Evaluation summary (layout of tab:model-safety)",
         "",
-        "Mean ± std (population) over ok episodes" + (" and weight seeds" if max(seeds.values(), default=1) > 1
-                                                       else "") + "; 95% bootstrap intervals in summary.csv. "
+        "Mean ± std (population) over ok episodes" + (" and weight seeds" if pooled else "")
+        + "; 95% bootstrap intervals in summary.csv. "
         "Density bins by " + "; ".join(f"{BIN_BASES[b]} for {n} episode(s)" for b, n in used.items()) + ". "
         "Speed adherence: share of aircraft-seconds within 10 kt of the desired CAS, 10 kt included. LoS time: "
         "pair-seconds in loss of separation (5 NM). NMACs: aircraft pairs closer than 500 ft. Episodes: ok "
-        "episodes per policy" + (f". {len(failed)} failed episode(s) are not counted (see episodes.csv)."
-                                 if failed else "."),
+        "episodes per policy" + (f". {failed} failed episode(s) are not counted (see episodes.csv)." if failed
+                                 else "."),
         "",
     ]
-    if any(n > 1 for n in seeds.values()):
+    if pooled:
         lines[2:2] = ["Weight seeds: " + ", ".join(f"{p} {n}" for p, n in seeds.items()) + ".", ""]
-    head = ["Environment", "Density", "Episodes"]
-    for p in policies:
-        head += [f"{p} {label}" for _, label in SUMMARY_METRICS]
+    head = ["Environment", "Density", "Episodes", *(f"{p} {label}" for p in policies for _, label in SUMMARY_METRICS)]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("| " + " | ".join(["---"] * 3 + ["---:"] * (len(head) - 3)) + " |")
-    prev_env = None
-    for row in table:
-        env = row["environment"] if row["environment"] != prev_env else ""
-        prev_env = row["environment"]
+    shown = table.environment.where(table.environment != table.environment.shift(), "")  # once per environment
+    for env, row in zip(shown, table.to_dict("records"), strict=True):
         counts = [str(row[f"{p}/episodes"]) for p in policies]
         cells = [env, row["density"].replace("<=", "≤"), counts[0] if len(set(counts)) == 1 else "/".join(counts)]
-        for p in policies:
-            cells += [_cell(row[f"{p}/{k}_mean"], row[f"{p}/{k}_std"], k) for k, _ in SUMMARY_METRICS]
+        cells += [_mean_std(row[f"{p}/{k}_mean"], row[f"{p}/{k}_std"], k) for p in policies for k in METRICS]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
-def write_summary(out: Path, rows: Sequence[dict], policies: Sequence[str] | None = None) -> None:
-    table, policies = summary_rows(rows, policies)
-    _write_rows(out / "summary.csv", [{k: _fmt(v) for k, v in r.items()} for r in table],
-                summary_columns(policies))
-    (out / "summary.md").write_text(summary_markdown(table, policies, rows))
+def _write_table(path: Path, table: pd.DataFrame) -> None:
+    """``table`` as CSV, numbers to 6 significant digits and NaN empty, moved into place at once. Lines end in
+    CRLF, as the csv module ends those of episodes.csv."""
+    tmp = path.with_name(path.name + ".tmp")
+    table.to_csv(tmp, index=False, float_format="%.6g", lineterminator="\r\n")
+    tmp.replace(path)
 
 
-def paired_differences(rows: Sequence[dict], a: str, b: str) -> list[dict]:
+def write_summary(out: Path, rows: Sequence[dict] | pd.DataFrame, policies: Sequence[str] | None = None) -> None:
+    """summary.csv and summary.md of episode ``rows`` (dicts or an `episodes_frame`), one column group per policy
+    (by default every policy of ``rows``, in their order)."""
+    frame = episodes_frame(rows)
+    policies = list(dict.fromkeys(frame.policy)) if policies is None else list(policies)
+    ok = ok_episodes(frame)
+    table = summary_table(ok, policies)
+    _write_table(out / "summary.csv", table)
+    (out / "summary.md").write_text(summary_markdown(table, policies, ok, int((frame.status != "ok").sum())))
+
+
+def paired_differences(rows: Sequence[dict] | pd.DataFrame, a: str, b: str) -> pd.DataFrame:
     """Policy ``a`` minus policy ``b`` on the scenarios both flew ok, per case and overall.
 
     Each scenario's value is its mean over the weight seeds evaluated on it. One row per case (and ``overall``)
     with ``pairs`` and, per metric, ``<metric>_diff`` (mean of a - b), ``_ci_low`` and ``_ci_high`` (bootstrap
     over the paired scenarios)."""
-    values: dict[tuple[str, str, str], list[dict]] = {}
-    for r in rows:
-        if r.get("status") == "ok" and r["policy"] in (a, b):
-            values.setdefault((r["policy"], r["case"], r["scenario"]), []).append(r)
+    import pandas as pd
 
-    def mean_of(key, metric):
-        return float(np.nanmean([_float(r[metric]) for r in values[key]]))
-
-    pairs = sorted({(c, sc) for (p, c, sc) in values if p == a and (b, c, sc) in values},
-                   key=lambda k: (_case_order(k[0]), _natural_key(Path(k[1]))))
+    frame = episodes_frame(rows)
+    ok = _numbers(frame[(frame.status == "ok") & frame.policy.isin([a, b])], METRICS)
+    per_scenario = ok.groupby(["policy", "case", "scenario"])[list(METRICS)].mean().reset_index()
+    pairs = per_scenario[per_scenario.policy == a].merge(per_scenario[per_scenario.policy == b],
+                                                         on=["case", "scenario"], suffixes=("_a", "_b"))
+    order = sorted(pairs.index, key=lambda i: (_case_order(pairs.case[i]), _natural_key(Path(pairs.scenario[i]))))
+    pairs = pairs.loc[order]
     rng = np.random.default_rng(0)
     out = []
-    for case in [*dict.fromkeys(c for c, _ in pairs), "overall"]:
-        sel = [k for k in pairs if case in ("overall", k[0])]
+    for case, sel in [*pairs.groupby("case", sort=False), ("overall", pairs)]:
         row = {"case": case, "pairs": len(sel)}
-        for metric, _ in SUMMARY_METRICS:
-            d = np.asarray([mean_of((a, *k), metric) - mean_of((b, *k), metric) for k in sel])
-            d = d[~np.isnan(d)]
-            row[f"{metric}_diff"] = float(d.mean()) if d.size else math.nan
-            row[f"{metric}_ci_low"], row[f"{metric}_ci_high"] = bootstrap_ci([d.tolist()], rng)
+        for metric in METRICS:
+            d = (sel[f"{metric}_a"] - sel[f"{metric}_b"]).dropna()
+            row[f"{metric}_diff"] = d.mean()
+            row[f"{metric}_ci_low"], row[f"{metric}_ci_high"] = bootstrap_ci([d.to_numpy()], rng)
         out.append(row)
-    return out
+    return pd.DataFrame(out, columns=["case", "pairs", *(f"{m}_{s}" for m in METRICS
+                                                         for s in ("diff", "ci_low", "ci_high"))])
 
 
 def compare(folder: str, a: str, b: str) -> int:
@@ -1314,18 +1323,17 @@ def compare(folder: str, a: str, b: str) -> int:
         if name not in have:
             raise UsageError(f"compare: {path} has no policy {name!r}; it has {', '.join(have) or 'none'}")
     table = paired_differences(rows, a, b)
-    if not table[-1]["pairs"]:
+    if not table.pairs.iat[-1]:
         raise UsageError(f"compare: {a} and {b} have no scenario that both flew ok in {path}")
-    cols = ["case", "pairs"] + [f"{m}_{s}" for m, _ in SUMMARY_METRICS for s in ("diff", "ci_low", "ci_high")]
     csv_path = Path(folder) / f"compare-{_tag_safe(a)}-vs-{_tag_safe(b)}.csv"
-    _write_rows(csv_path, [{k: _fmt(v) for k, v in r.items()} for r in table], cols)
+    _write_table(csv_path, table)
     print(f"{a} minus {b}, paired on the same scenarios (each the mean over its weight seeds); 95% bootstrap "
           "interval; * where it excludes 0\n")
     print("| Case | Pairs | " + " | ".join(f"Δ {label}" for _, label in SUMMARY_METRICS) + " |")
     print("| --- | ---: | " + " | ".join("---:" for _ in SUMMARY_METRICS) + " |")
-    for r in table:
+    for r in table.to_dict("records"):
         cells = []
-        for m, _ in SUMMARY_METRICS:
+        for m in METRICS:
             d = METRIC_DECIMALS[m]
             lo, hi, diff = r[f"{m}_ci_low"], r[f"{m}_ci_high"], r[f"{m}_diff"]
             star = "*" if lo > 0 or hi < 0 else ""
@@ -1338,26 +1346,27 @@ def compare(folder: str, a: str, b: str) -> int:
 
 def merge(dirs: Sequence[str], out: str, renames: Sequence[str] = ()) -> int:
     """Put several evaluation folders side by side: their episodes in one file, one summary."""
+    import pandas as pd
+
     mapping = {}
     for r in renames:
         old, sep, new = r.partition("=")
         if not sep or not old or not new:
             raise UsageError(f"--rename {r}: expected OLD=NEW")
         mapping[old] = _tag_safe(new)
-    rows: list[dict] = []
+    frames = []
     for d in dirs:
         path = Path(d) / "episodes.csv"
         if not path.is_file():
             raise UsageError(f"{d}: no episodes.csv there (not an evaluation folder)")
-        for r in read_rows(path):
-            r["policy"] = mapping.get(r["policy"], r["policy"])
-            r["source"] = str(Path(d))
-            rows.append(r)
+        frames.append(episodes_frame(read_rows(path)).assign(source=str(Path(d))))
+    merged = pd.concat(frames, ignore_index=True)
+    merged["policy"] = merged.policy.map(lambda p: mapping.get(p, p))
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_rows(out_dir / "episodes.csv", rows, [*COLUMNS, "source"])
-    write_summary(out_dir, rows)
-    print(f"merged {len(rows)} episodes of {len(dirs)} folders into {out_dir / 'episodes.csv'}, "
+    _write_table(out_dir / "episodes.csv", merged)
+    write_summary(out_dir, merged)
+    print(f"merged {len(merged)} episodes of {len(dirs)} folders into {out_dir / 'episodes.csv'}, "
           f"{out_dir / 'summary.md'}")
     return EXIT_OK
 
