@@ -44,19 +44,24 @@ def plan_of(scenario) -> airspace.EpisodePlan:
 
 def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los: bool,
         limit_s: Callable[[airspace.EpisodePlan], float], sample_seed: int | None = None,
-        envs_at_once: int = ENVS_AT_ONCE, progress: Callable[[int, dict], None] | None = None) -> list[dict]:
+        envs_at_once: int = ENVS_AT_ONCE, progress: Callable[[int, dict], None] | None = None,
+        device: str = "cpu") -> list[dict]:
     """The metrics row of each plan's episode, in plan order. ``model`` None: no advisories (policy none).
 
     ``limit_s(plan)``: the episode's time limit, as the BlueSky path sets it. Actions are the policy's most
-    likely ones, or drawn with a generator seeded by ``sample_seed``. ``progress(queue_index, row)`` is
-    called as each episode ends."""
+    likely ones, or drawn with a CPU generator seeded by ``sample_seed``. ``progress(queue_index, row)`` is
+    called as each episode ends. ``device`` (one of ``policy.DEVICES``) is where the batched forward pass
+    runs; ``model`` is moved there. Raises ValueError for "cuda" where torch sees no GPU."""
     import torch
 
     from marl_sa.controller import ControllerConfig
     from marl_sa.env import EnvConfig
     from marl_sa.fastsim import NO_ADVISORY, FastVectorEnv
-    from marl_sa.policy import policy_actions
+    from marl_sa.policy import policy_actions, resolve_device
 
+    target = resolve_device(device)
+    if model is not None:
+        model.to(target)
     config = EnvConfig(case=case, controller=ControllerConfig(remove_stopped_in_los=stop_in_los))
     env = FastVectorEnv(max(1, min(envs_at_once, len(plans))), 0, config, plans=list(plans), limit_s=limit_s,
                         plugin_replay=True)

@@ -37,6 +37,7 @@ from marl_sa.units import R_PZ_M, kt_to_mps
 OWNSHIP_DIM = 2
 INTRUDER_DIM = 7
 KINDS = ("transformer", "attention")
+DEVICES = ("cpu", "cuda", "auto")  # where a network runs (resolve_device)
 
 
 @dataclass
@@ -156,16 +157,29 @@ class ActorCritic(nn.Module):
         `deterministic`, else a sample drawn with `generator` (the global torch RNG when None).
         """
         logits, value = self(ownship, intruders, mask)
-        log_p = F.log_softmax(logits, dim=-1)  # [B, A]
-        p = log_p.exp()
-        if action is None:
-            if deterministic:
-                action = logits.argmax(dim=-1)
-            else:
-                action = torch.multinomial(p, 1, generator=generator).squeeze(-1)
-        log_prob = log_p.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
-        entropy = -(p * log_p).sum(dim=-1)
-        return action, log_prob, entropy, value
+        return (*act_on_logits(logits, action, deterministic, generator), value)
+
+
+def act_on_logits(
+    logits: torch.Tensor,
+    action: torch.Tensor | None = None,
+    deterministic: bool = False,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(action [B] long, log_prob [B], entropy [B]) of the categorical policy with `logits` [B, A], as
+    `ActorCritic.act` gives them: `action` scored when given, else the argmax or a sample drawn with
+    `generator`. Apart from the network so that a network on the GPU can be sampled on the CPU, where the
+    run's seeded RNG is."""
+    log_p = F.log_softmax(logits, dim=-1)  # [B, A]
+    p = log_p.exp()
+    if action is None:
+        if deterministic:
+            action = logits.argmax(dim=-1)
+        else:
+            action = torch.multinomial(p, 1, generator=generator).squeeze(-1)
+    log_prob = log_p.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
+    entropy = -(p * log_p).sum(dim=-1)
+    return action, log_prob, entropy
 
 
 def _init_heads(policy_head: nn.Linear, value_head: nn.Linear) -> None:
@@ -380,7 +394,8 @@ def policy_actions(
     generator: torch.Generator | None = None,
 ) -> np.ndarray:
     """Actions (int64 [B], 0 / 1 / 2) for numpy features, as the BlueSky plugin needs them: the most likely
-    action when `deterministic`, else one drawn from the policy with `generator`."""
+    action when `deterministic`, else one drawn from the policy with `generator` (a CPU generator: the
+    network runs on its own device, the draw on the CPU)."""
     device = next(model.parameters()).device
     ownship = torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device)
     intruders = torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device)
@@ -388,5 +403,20 @@ def policy_actions(
     if ownship.ndim == 2 and ownship.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     with torch.inference_mode():
-        action, _, _, _ = model.act(ownship, intruders, mask, deterministic=deterministic, generator=generator)
-    return action.cpu().numpy().astype(np.int64)
+        logits, _ = model(ownship, intruders, mask)
+        action, _, _ = act_on_logits(logits.cpu(), deterministic=deterministic, generator=generator)
+    return action.numpy().astype(np.int64)
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device of a `--device` choice (DEVICES): "auto" is CUDA where torch sees a GPU, else the CPU.
+    Raises ValueError, in one line that says what to do, for "cuda" where torch sees none."""
+    if name not in DEVICES:
+        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {name!r}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        build = f"a CUDA {torch.version.cuda} build" if torch.version.cuda else "a CPU-only build"
+        raise ValueError(f"cuda asked for, but torch {torch.__version__} ({build}) sees no CUDA device: give cpu "
+                         "or auto, or install torch for your CUDA (README)")
+    return torch.device(name)

@@ -321,7 +321,9 @@ def ppo_update(
     `model.act(ownship, intruders, mask, action=...)` scores the stored actions. Each minibatch is
     sliced by index and trimmed to the longest intruder prefix it holds: the same numbers as padding
     every minibatch to K_max (masked keys get zero attention weight), without the padded work.
-    `generator` drives the shuffles, so a seeded generator gives the same minibatches.
+    `generator` drives the shuffles, so a seeded generator gives the same minibatches. It is a CPU generator
+    and the shuffles and trim lengths are worked out on the CPU whatever the model's device, so a run's
+    minibatches are the same on every device; the batch's tensors go to the model's device once.
 
     Raises NonFiniteLossError naming the epoch and minibatch, before `optimizer.step()`, when the loss
     or the gradient norm is not finite (and before any step when the batch itself holds NaN / inf).
@@ -334,14 +336,16 @@ def ppo_update(
         raise ValueError("ppo_update: the batch holds no transitions")
     # The trim length of each transition: one past its last real intruder (n_intruders when the
     # real intruders come first, as features.observe and the vector env produce them).
+    n_intruders = batch.n_intruders.long().cpu()
     slots = torch.arange(1, batch.mask.shape[1] + 1, dtype=torch.long)
-    prefix = (batch.mask.long() * slots).amax(1) if batch.mask.shape[1] else batch.n_intruders.long()
-    ownship = batch.ownship.float().contiguous()
-    intruders = batch.intruders.float().contiguous()
-    mask = batch.mask.contiguous()
-    actions = batch.actions.long()
-    old_log_probs, old_values = batch.log_probs.float(), batch.values.float()
-    advantages, returns = batch.advantages.float(), batch.returns.float()
+    prefix = (batch.mask.cpu().long() * slots).amax(1) if batch.mask.shape[1] else n_intruders
+    device = next(model.parameters()).device
+    ownship = batch.ownship.float().contiguous().to(device)
+    intruders = batch.intruders.float().contiguous().to(device)
+    mask = batch.mask.contiguous().to(device)
+    actions = batch.actions.long().to(device)
+    old_log_probs, old_values = batch.log_probs.float().to(device), batch.values.float().to(device)
+    advantages, returns = batch.advantages.float().to(device), batch.returns.float().to(device)
     params = [p for p in model.parameters() if p.requires_grad]
 
     model.train()
@@ -350,9 +354,10 @@ def ppo_update(
     model.detach_critic = cfg.critic_grad == "detach"
     try:
         for epoch in range(cfg.epochs):
-            chunks = _minibatches(batch.n_intruders.long(), cfg, generator)
+            chunks = _minibatches(n_intruders, cfg, generator)
             for i, idx in enumerate(chunks):
                 k_mb = int(prefix.index_select(0, idx).max())
+                idx = idx.to(device)
                 _, new_log_prob, entropy, new_values = model.act(
                     ownship.index_select(0, idx),
                     intruders[:, :k_mb].index_select(0, idx),
