@@ -35,7 +35,7 @@ from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
 from marl_sa.env import INTRUDER_DIM, EnvConfig
 from marl_sa.metrics import HOVER_CAS_MPS, adherent
-from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy
+from marl_sa.policy import DEVICES, KINDS, PolicyConfig, act_on_logits, compile_encoder, make_policy, resolve_device
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
 from marl_sa.vector import WorkerError
@@ -51,7 +51,7 @@ METRIC_COLUMNS = (
     "env_steps_per_s", "rollout_s", "update_s", "hover_share", "explained_variance", "grad_norm", "lr",
 )
 # What a resumed run must be given as it was started with: the rest (updates, threads, compile, where env 0
-# runs) may change between the parts of a run.
+# runs, the device) may change between the parts of a run.
 RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
                 *REWARD_FIELDS, "ppo", "policy_config")
 # The ranges of the integer flags (inclusive): wide around the paper's values (1-3 layers, 8 envs, 4096 s), narrow
@@ -93,6 +93,9 @@ class Args:
     env_in_process: str = "auto"
     threads: int = 1  # torch threads: BlueSky's env workers share the cores; --backend fast: 2 measured faster (README)
     compile: bool = False  # torch.compile the transformer's encoder layers (policy.compile_encoder)
+    # Where the network runs (policy.DEVICES; auto: cuda where torch sees a GPU). The CPU by default: a same-seed
+    # run repeats bit for bit there, on any machine.
+    device: str = "cpu"
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
     # The reward weights the paper leaves open (alpha_conflict, alpha_los; alpha_v = 1 is implied by its returns).
@@ -211,6 +214,12 @@ def parse_args(argv=None) -> Args:
                    help="torch.compile the transformer's encoder layers: a faster PPO update at --threads 1 "
                         "(measured 1.12x; 0.97x at 2 threads), the same arithmetic up to rounding; needs a C++ "
                         "compiler; the first update compiles for some seconds")
+    p.add_argument("--device", choices=DEVICES, default=Args.device,
+                   help="where the network runs, for the rollout's forward passes and the PPO update: cpu (the "
+                        "default), cuda, or auto (cuda where torch sees a GPU, else cpu). A runtime choice: "
+                        "actions are drawn on the CPU with the run's seeded RNG and checkpoints hold CPU tensors, "
+                        "so a run may be resumed on another device. Same-seed runs repeat bit for bit on the "
+                        "CPU; on cuda they do not (its atomic adds sum in varying order), nor match the CPU's")
     p.add_argument("--signed-speed-deviation", action="store_true",
                    help="not the paper's: the policy sees the signed cas - desired instead of |cas - desired|, "
                         "which hides whether an aircraft is below or above its desired speed")
@@ -253,9 +262,13 @@ def parse_args(argv=None) -> Args:
     out = out or f"runs/{values['policy']}-{values['layers']}-s{values['seed']}"
     args = Args(**values, out=out, ppo=ppo, policy_config=settings.get("policy_config", {}))
     for name, choices in (("policy", KINDS), ("backend", BACKENDS), ("case", airspace.CASES),
-                          ("env_in_process", ("auto", "yes", "no"))):
+                          ("env_in_process", ("auto", "yes", "no")), ("device", DEVICES)):
         if getattr(args, name) not in choices:
             p.error(f"{name} must be one of {', '.join(choices)}, got {getattr(args, name)!r}")
+    try:
+        resolve_device(args.device)
+    except ValueError as err:
+        p.error(f"--device: {err}")
     try:
         args.policy_cfg()
     except (TypeError, ValueError) as err:
@@ -481,12 +494,14 @@ def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list,
     value head's output when the run normalises its value targets)."""
     for _ in range(horizon):
         with torch.inference_mode():
-            action, log_prob, _, value = model.act(torch.from_numpy(batch.ownship),
-                                                   torch.from_numpy(batch.intruders),
-                                                   torch.from_numpy(batch.mask))
+            logits, value = model(*_on_device(batch, model))
+            # Drawn on the CPU with the global torch RNG whatever the network's device: that RNG's state is the
+            # one a checkpoint saves, so a run resumed on any device draws on from it.
+            action, log_prob, _ = act_on_logits(logits.cpu())
         actions = action.numpy()
         out = vec.step(actions)
-        values = value.numpy() if vnorm is None else vnorm.denormalize(value.numpy().astype(np.float64))
+        value = value.cpu().numpy()
+        values = value if vnorm is None else vnorm.denormalize(value.astype(np.float64))
         rollout.add(batch, actions, log_prob.numpy(), values, out.rewards, out.terminated,
                     out.truncated, final_values(model, out.final, vnorm) if out.truncated.any() else None)
         episodes.extend(out.episodes)
@@ -498,9 +513,15 @@ def final_values(model, batch, vnorm: ValueNormalizer | None = None) -> np.ndarr
     if not len(batch.callsigns):
         return np.zeros(0)
     with torch.inference_mode():
-        _, value = model(torch.from_numpy(batch.ownship), torch.from_numpy(batch.intruders),
-                         torch.from_numpy(batch.mask))
-    return value.numpy() if vnorm is None else vnorm.denormalize(value.numpy().astype(np.float64))
+        _, value = model(*_on_device(batch, model))
+    value = value.cpu().numpy()
+    return value if vnorm is None else vnorm.denormalize(value.astype(np.float64))
+
+
+def _on_device(batch, model) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A vector env batch's (ownship, intruders, mask) as tensors on `model`'s device."""
+    device = next(model.parameters()).device
+    return tuple(torch.from_numpy(x).to(device) for x in (batch.ownship, batch.intruders, batch.mask))
 
 
 def normalized_targets(batch: RolloutBatch, vnorm: ValueNormalizer) -> RolloutBatch:
@@ -530,12 +551,17 @@ def train(args: Args) -> Path:
         # run stopped in its first update has nothing to lose and starts again).
         raise SystemExit(f"{out} already holds a run (checkpoint_last, metrics.csv): continue it with --resume, "
                          "or give another --out")
+    try:
+        device = resolve_device(args.device)
+    except ValueError as err:
+        raise SystemExit(f"--device: {err}") from err
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     pcfg = args.policy_cfg()
-    model = make_policy(pcfg)
+    model = make_policy(pcfg)  # on the CPU, from the CPU RNG: the same initial weights on every device
     if args.init_from is not None:
         _init_weights(model, args.init_from)
+    model.to(device)
     optimizer = make_optimizer(model, args.ppo)
     if args.compile:
         compile_encoder(model)
