@@ -4,12 +4,14 @@ Each update: collect ``horizon`` simulated seconds from each of ``envs`` environ
 batched over every agent of every environment, compute GAE per agent trajectory (terminal aircraft are
 not bootstrapped, aircraft still flying at the end of the rollout are), then ``epochs`` passes of
 clipped PPO over shuffled minibatches. Writes ``config.json``, ``metrics.csv`` (one row per update),
-TensorBoard events, ``checkpoint_last.safetensors`` (every update, in one atomic move: weights, optimiser,
-RNG and the metrics rows so far) and ``policy.safetensors`` + ``policy.json`` at the end. ``--resume``
-continues from ``checkpoint_last``, with metrics.csv rewritten to the rows of its updates: a run killed at
-any point resumes with every update's row once. Ctrl-C or SIGTERM stops the run: the update in progress
-is dropped, and the policy of the last completed update is written as ``policy.*`` (the same weights as
-``checkpoint_last``), so a run stopped early is evaluated like a finished one and can still be resumed.
+TensorBoard events under ``tb/`` (CleanRL's layout: ``charts/`` and ``losses/`` tags over env-seconds, the
+hyperparameters as a text table), ``checkpoint_last.safetensors`` (every update, in one atomic move:
+weights, optimiser, RNG and the metrics rows so far) and ``policy.safetensors`` + ``policy.json`` at the
+end. ``--resume`` continues from ``checkpoint_last``, with metrics.csv rewritten to the rows of its
+updates: a run killed at any point resumes with every update's row once. Ctrl-C or SIGTERM stops the
+run: the update in progress is dropped, and the policy of the last completed update is written as
+``policy.*`` (the same weights as ``checkpoint_last``), so a run stopped early is evaluated like a finished
+one and can still be resumed.
 An environment worker that dies stops the run the same way, with exit code 1.
 """
 
@@ -50,6 +52,19 @@ METRIC_COLUMNS = (
     "value_loss", "approx_kl", "clip_fraction", "episodes", "nmacs", "los_s", "speed_adherence",
     "env_steps_per_s", "rollout_s", "update_s", "hover_share", "explained_variance", "grad_norm", "lr",
 )
+# The TensorBoard tag of each metrics column but the steps, grouped as CleanRL groups them: what the rollout
+# saw and the run's pace under charts/, the PPO update's statistics under losses/. Their step is env_steps.
+TB_TAGS = {
+    "lambda_return": "charts/lambda_return", "mean_reward": "charts/mean_reward", "episodes": "charts/episodes",
+    "nmacs": "charts/nmacs", "los_s": "charts/los_s", "speed_adherence": "charts/speed_adherence",
+    "hover_share": "charts/hover_share", "transitions": "charts/transitions", "lr": "charts/learning_rate",
+    "env_steps_per_s": "charts/rollout_SPS", "rollout_s": "charts/rollout_s", "update_s": "charts/update_s",
+    "policy_loss": "losses/policy_loss", "value_loss": "losses/value_loss", "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl", "clip_fraction": "losses/clipfrac",
+    "explained_variance": "losses/explained_variance", "grad_norm": "losses/grad_norm",
+}
+# And env-seconds per second of the whole update, rollout and PPO, as CleanRL's SPS counts them.
+TB_SPS = "charts/SPS"
 # What a resumed run must be given as it was started with: the rest (updates, threads, compile, where env 0
 # runs, the device) may change between the parts of a run.
 RUN_DEFINING = ("policy", "layers", "envs", "horizon", "seed", "backend", "case", "signed_speed_deviation",
@@ -594,8 +609,8 @@ def train(args: Args) -> Path:
         # save_training_state's to clear).
         checkpoint.discard_interrupted_writes(ckpt.with_suffix(".safetensors"), metrics_path, out / "config.json",
                                               *checkpoint.checkpoint_paths(out / "policy"))
-        config = json.dumps(dict(args.to_dict(), policy_config=pcfg.to_dict()), indent=2)
-        checkpoint.atomic_write(out / "config.json", config.encode())
+        run_config = dict(args.to_dict(), policy_config=pcfg.to_dict())
+        checkpoint.atomic_write(out / "config.json", json.dumps(run_config, indent=2).encode())
         if args.resume and log is None and metrics_path.exists():  # a checkpoint of an older marl-sa, without its log
             log = metrics_path.read_text().splitlines(keepends=True)
         rows = _rows_of_updates(log or [], start)
@@ -613,6 +628,9 @@ def train(args: Args) -> Path:
     from tqdm import tqdm
 
     writer = SummaryWriter(str(out / "tb"))
+    # At the env-seconds this part of the run starts from: a resumed run records what it resumed with.
+    writer.add_text("hyperparameters", hyperparameters_markdown(run_config, device), start * args.envs * args.horizon)
+    writer.flush()
     done = start
     failure = None
     stop = _Stop()
@@ -660,9 +678,9 @@ def train(args: Args) -> Path:
                 done = update + 1
                 with open(metrics_path, "a", newline="") as f:
                     f.write(line)
-            for k, v in row.items():
-                if k != "update":
-                    writer.add_scalar(k, v, update + 1)
+            for key, tag in TB_TAGS.items():
+                writer.add_scalar(tag, row[key], row["env_steps"])
+            writer.add_scalar(TB_SPS, args.envs * args.horizon / (t2 - t0), row["env_steps"])
             writer.flush()
             bar.set_postfix(ret=f"{row['lambda_return']:.1f}", ent=f"{row['entropy']:.2f}",
                             nmac=row["nmacs"], sps=f"{row['env_steps_per_s']:.0f}")
@@ -689,6 +707,20 @@ def train(args: Args) -> Path:
         kept = f"{out}/policy.* holds update {done} (resume with --resume)" if done else "no update was completed"
         raise SystemExit(f"error: update {done + 1} stopped: {summary.rstrip(':')}; {kept}")
     return out
+
+
+def hyperparameters_markdown(run_config: dict, device: torch.device) -> str:
+    """A run's config.json settings as the Markdown table CleanRL writes to TensorBoard ("|param|value|"), the
+    ppo and policy_config sections as dotted names, and the device the run found its --device to be."""
+    rows = []
+    for name, value in run_config.items():
+        if isinstance(value, dict):
+            rows += [(f"{name}.{k}", v) for k, v in value.items()]
+        else:
+            rows.append((name, value))
+    rows.append(("device (resolved)", str(device)))
+    cells = [(name, str(value).replace("|", r"\|")) for name, value in rows]  # a "|" in a path would split its cell
+    return "|param|value|\n|-|-|\n" + "\n".join(f"|{name}|{value}|" for name, value in cells)
 
 
 def _init_weights(model, path: str) -> None:
