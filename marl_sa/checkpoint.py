@@ -13,14 +13,14 @@ the previous state or the next one, never a mix. The header can carry the traine
 with the state they belong to. Training states written as a pair by older marl-sa versions still load.
 A training state's policy can be written out on its own while (or after) the run goes on:
 ``python -m marl_sa.checkpoint export runs/x/checkpoint_last runs/x/policy-u150``; ``show`` prints a
-checkpoint's header.
+checkpoint's header. What can be read and checked without torch (the files, the headers, the SHA-256, the
+tensors' layout) is `marl_sa.policy_file`'s, and loading goes through it.
 """
 
 from __future__ import annotations
 
 import argparse
 import glob
-import hashlib
 import json
 import os
 import sys
@@ -36,24 +36,21 @@ from torch import nn
 
 import marl_sa
 from marl_sa.policy import ActorCritic, PolicyConfig, make_policy
-
-POLICY_FORMAT = "marl-sa-policy"
-STATE_FORMAT = "marl-sa-training-state"
-FORMAT_VERSION = 1
-_TRAIN_HINT = "train one with `python -m marl_sa.train`, or use the `none` / `mvp` baselines instead"
-
-
-class CheckpointError(Exception):
-    """A checkpoint could not be loaded (or saved); the message says what was wrong and what to do."""
-
-
-def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
-    """(tensor file, JSON file) of a checkpoint named with or without its suffix."""
-    base = Path(path)
-    if base.suffix in (".safetensors", ".json"):
-        base = base.with_suffix("")
-    return base.with_name(base.name + ".safetensors"), base.with_name(base.name + ".json")
-
+from marl_sa.policy_file import (
+    FORMAT_VERSION,
+    POLICY_FORMAT,
+    STATE_FORMAT,
+    CheckpointError,
+    check_fit,
+    checkpoint_name,
+    checkpoint_paths,
+    config_error,
+    data_region,
+    format_of,
+    read_checked,
+    sha256,
+    unreadable,
+)
 
 # ------------------------------------------------------------------------------------------ policy
 
@@ -65,14 +62,14 @@ def save_policy(
     state = _detached(model.state_dict())
     _check_fit(cfg, {k: tuple(v.shape) for k, v in state.items()}, "the model being saved")
     weights = save_tensors(state, metadata={"format": POLICY_FORMAT})
-    header = _header(POLICY_FORMAT, cfg, extra, _sha256(weights))
+    header = _header(POLICY_FORMAT, cfg, extra, sha256(weights))
     return _write_pair(path, weights, header)
 
 
 def load_policy(path: str | os.PathLike) -> tuple[ActorCritic, PolicyConfig, dict]:
     """(model in eval mode, its config, the extra dict saved with it). Raises CheckpointError."""
     tensors, header, cfg = _read(path, POLICY_FORMAT)
-    _check_fit(cfg, {k: tuple(v.shape) for k, v in tensors.items()}, f"the weights in {_name(path)}")
+    _check_fit(cfg, {k: tuple(v.shape) for k, v in tensors.items()}, f"the weights in {checkpoint_name(path)}")
     with torch.random.fork_rng(devices=[]):  # building the model must not move the caller's RNG
         model = make_policy(cfg)
     model.load_state_dict(tensors, strict=True)
@@ -114,7 +111,7 @@ def save_training_state(
     atomic_write(weights_path, _self_describing(tensors, STATE_FORMAT, header))
     # The pair an older marl-sa saved here, and its save's leftovers (which `_read_pair` may have needed until
     # now), are superseded.
-    if _format_of(json_path) == STATE_FORMAT:
+    if format_of(json_path) == STATE_FORMAT:
         json_path.unlink(missing_ok=True)
     discard_interrupted_writes(json_path)
     return weights_path
@@ -129,7 +126,7 @@ def load_training_state(
     """Restore `model`, `optimizer`, the global torch RNG and the named `generators` in place from a
     training state; returns (config, extra). Raises CheckpointError (nothing is changed then)."""
     tensors, header, cfg = _read(path, STATE_FORMAT)
-    name = _name(path)
+    name = checkpoint_name(path)
     model_cfg = getattr(model, "cfg", None)
     if isinstance(model_cfg, PolicyConfig) and model_cfg != cfg:
         raise CheckpointError(
@@ -181,7 +178,8 @@ def read_training_log(path: str | os.PathLike) -> list[str] | None:
     none (a state saved without a log, or by an older marl-sa). Raises CheckpointError."""
     log = _read(path, STATE_FORMAT)[1].get("log")
     if log is not None and not (isinstance(log, list) and all(isinstance(line, str) for line in log)):
-        raise CheckpointError(f"{_name(path)} holds a log that is not a list of lines: it is damaged; start afresh.")
+        raise CheckpointError(f"{checkpoint_name(path)} holds a log that is not a list of lines: it is damaged; "
+                              "start afresh.")
     return log
 
 
@@ -190,19 +188,19 @@ def export_policy(state_path: str | os.PathLike, out_path: str | os.PathLike) ->
     with the state's extra data (update counter, run arguments) and ``exported_from``. Raises CheckpointError."""
     tensors, header, cfg = _read(state_path, STATE_FORMAT)
     weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
-    _check_fit(cfg, {k: tuple(v.shape) for k, v in weights.items()}, f"the weights in {_name(state_path)}")
-    if STATE_FORMAT in (_format_of(p) for p in checkpoint_paths(out_path)):
-        raise CheckpointError(f"{_name(out_path)} is a training state: a policy written over it would lose the "
-                              "run's optimiser and RNG state (no --resume). Give the policy another name.")
+    _check_fit(cfg, {k: tuple(v.shape) for k, v in weights.items()}, f"the weights in {checkpoint_name(state_path)}")
+    if STATE_FORMAT in (format_of(p) for p in checkpoint_paths(out_path)):
+        raise CheckpointError(f"{checkpoint_name(out_path)} is a training state: a policy written over it would "
+                              "lose the run's optimiser and RNG state (no --resume). Give the policy another name.")
     extra = dict(header.get("extra") or {}, exported_from=str(checkpoint_paths(state_path)[0]))
     data = save_tensors(weights, metadata={"format": POLICY_FORMAT})
-    return _write_pair(out_path, data, _header(POLICY_FORMAT, cfg, extra, _sha256(data)))
+    return _write_pair(out_path, data, _header(POLICY_FORMAT, cfg, extra, sha256(data)))
 
 
 def read_header(path: str | os.PathLike) -> dict:
     """The JSON header of a policy or a training state, checked as loading checks it. Raises CheckpointError."""
     weights_path, json_path = checkpoint_paths(path)
-    fmt = _format_of(weights_path) or _format_of(json_path) or POLICY_FORMAT
+    fmt = format_of(weights_path) or format_of(json_path) or POLICY_FORMAT
     return _read(path, fmt if fmt in (POLICY_FORMAT, STATE_FORMAT) else POLICY_FORMAT)[1]
 
 
@@ -212,27 +210,6 @@ def discard_interrupted_writes(*files: str | os.PathLike) -> None:
     for file in map(Path, files):
         for tmp in file.parent.glob(f".{glob.escape(file.name)}.*.tmp"):
             tmp.unlink(missing_ok=True)
-
-
-def _format_of(path: Path) -> str | None:
-    """The 'format' a checkpoint file declares: a JSON header's, or a safetensors file's metadata; None where the
-    file is missing or neither."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(8)
-            if len(head) == 8 and int.from_bytes(head, "little") <= _MAX_HEADER_BYTES:  # not the start of a JSON
-                head += f.read(int.from_bytes(head, "little"))
-                meta = _safetensors_metadata(head)
-                if meta is not None:
-                    return meta.get("format")
-            head += f.read()
-    except OSError:
-        return None
-    try:
-        header = json.loads(head)
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        return None
-    return header.get("format") if isinstance(header, dict) else None
 
 
 def _split_optimizer(state_dict: dict) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -284,10 +261,6 @@ def _detached(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous().clone() for k, v in state.items()}
 
 
-def _name(path: str | os.PathLike) -> str:
-    return str(checkpoint_paths(path)[0].with_suffix(""))
-
-
 def _header(fmt: str, cfg: PolicyConfig, extra: dict | None, weights_sha256: str | None = None) -> dict[str, Any]:
     header = {
         "format": fmt,
@@ -305,41 +278,10 @@ def _header(fmt: str, cfg: PolicyConfig, extra: dict | None, weights_sha256: str
     return header
 
 
-def _sha256(data) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-# A safetensors file: an 8-byte little-endian length, that many bytes of JSON (tensor offsets and the
-# string-valued "__metadata__"), then the tensor data, whose bytes do not depend on the metadata.
-_MAX_HEADER_BYTES = 100_000_000  # safetensors' own limit
-
-
-def _data_region(data) -> memoryview:
-    return memoryview(data)[8 + int.from_bytes(data[:8], "little"):]
-
-
-def _safetensors_metadata(data) -> dict | None:
-    """The "__metadata__" of safetensors bytes (or of their first bytes, header included); None where they do
-    not start with a safetensors header."""
-    if len(data) < 8:
-        return None
-    n = int.from_bytes(data[:8], "little")
-    if n > min(len(data) - 8, _MAX_HEADER_BYTES):
-        return None
-    try:
-        head = json.loads(bytes(data[8:8 + n]))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        return None
-    if not isinstance(head, dict):
-        return None
-    meta = head.get("__metadata__")
-    return meta if isinstance(meta, dict) else {}
-
-
 def _self_describing(tensors: dict[str, torch.Tensor], fmt: str, header: dict) -> bytes:
     """Safetensors bytes that carry `header` (with the SHA-256 of their tensor data) in their metadata."""
     plain = save_tensors(tensors, metadata={"format": fmt})
-    header = dict(header, weights_sha256=_sha256(_data_region(plain)))
+    header = dict(header, weights_sha256=sha256(data_region(plain)))
     return save_tensors(tensors, metadata={"format": fmt, "header": json.dumps(header)})
 
 
@@ -369,124 +311,23 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> None:
 
 def _read(path: str | os.PathLike, fmt: str) -> tuple[dict[str, torch.Tensor], dict, PolicyConfig]:
     """(tensors, header, config) of a checkpoint of format `fmt`: a self-describing file, or a pair."""
-    weights_path, json_path = checkpoint_paths(path)
+    checked = read_checked(path, fmt)
     try:
-        data = weights_path.read_bytes()
-    except FileNotFoundError:
-        data = None
-    meta = _safetensors_metadata(data) if data is not None else None
-    if meta is None or "header" not in meta:
-        return _read_pair(path, fmt, data)
+        cfg = PolicyConfig.from_dict(checked.header["config"])
+    except (TypeError, ValueError) as err:
+        raise config_error(checked.where, err) from err
     try:
-        header = json.loads(meta["header"])
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{weights_path} holds a header that is not valid JSON ({err}): the file is "
-                              f"damaged. Restore it, or {_TRAIN_HINT}.") from err
-    cfg = _checked_header(header, weights_path, _name(path), fmt)
-    tensors = _tensors(data, weights_path)
-    if header.get("weights_sha256") != _sha256(_data_region(data)):
-        raise CheckpointError(f"{weights_path} is damaged: its tensors do not match the SHA-256 saved in it. "
-                              f"Restore it from a copy, or {_TRAIN_HINT}.")
-    return tensors, header, cfg
-
-
-def _read_pair(path: str | os.PathLike, fmt: str, data: bytes | None) -> tuple[dict[str, torch.Tensor], dict,
-                                                                              PolicyConfig]:
-    weights_path, json_path = checkpoint_paths(path)
-    name = _name(path)
-    what = "policy checkpoint" if fmt == POLICY_FORMAT else "training state"
-    if data is None and not json_path.exists():
-        hint = _TRAIN_HINT if fmt == POLICY_FORMAT else "check the path, or start the run afresh"
-        raise CheckpointError(f"no {what} at {name}: neither {weights_path} nor {json_path} exists; {hint}.")
-    for present, missing in ((weights_path, json_path), (json_path, weights_path)):
-        if not missing.exists():
-            raise CheckpointError(
-                f"{missing} is missing ({present} exists): a checkpoint is the two files together. Copy the "
-                f"missing one from where {present.name} came from, or {_TRAIN_HINT}."
-            )
-    try:
-        header = json.loads(json_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(
-            f"{json_path} is not valid JSON ({err}): the file is damaged. Restore it, or {_TRAIN_HINT}."
-        ) from err
-    cfg = _checked_header(header, json_path, name, fmt)
-    tensors = _tensors(data, weights_path)
-    digest = _sha256(data)
-    if header.get("weights_sha256") != digest:
-        # A pair killed between its two moves (a policy, or a training state of an older marl-sa): the new
-        # header may be complete in its temporary file.
-        for tmp in sorted(json_path.parent.glob(f".{glob.escape(json_path.name)}.*.tmp")):
-            try:
-                pending = json.loads(tmp.read_text())
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-                continue
-            if isinstance(pending, dict) and pending.get("weights_sha256") == digest:
-                return tensors, pending, _checked_header(pending, tmp, name, fmt)
-        raise CheckpointError(
-            f"{weights_path} does not match {json_path} (SHA-256 differs): the two files come from different "
-            "saves (an interrupted save or a copy of only one of them) or the tensors were modified. "
-            "Copy both files from the same save."
-        )
-    return tensors, header, cfg
-
-
-def _checked_header(header, where: Path, name: str, fmt: str) -> PolicyConfig:
-    """The config of a checkpoint header of format `fmt`; raises CheckpointError saying what is wrong."""
-    what = "policy checkpoint" if fmt == POLICY_FORMAT else "training state"
-    if not isinstance(header, dict) or "format" not in header:
-        raise CheckpointError(f"{where} is JSON but not a marl-sa checkpoint header (no 'format' key).")
-    if header["format"] != fmt:
-        other = {POLICY_FORMAT: "a policy", STATE_FORMAT: "a training state (for resuming a run)"}
-        raise CheckpointError(
-            f"{name} is {other.get(header['format'], repr(header['format']))}, not a {what}: "
-            + (
-                "point to the policy checkpoint saved beside it."
-                if fmt == POLICY_FORMAT
-                else "resume from the training state the trainer saved, not from a policy."
-            )
-        )
-    if header.get("version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{where} has checkpoint format version {header.get('version')!r}; this marl-sa reads "
-            f"version {FORMAT_VERSION}. Use the marl-sa version that wrote it (marl_sa_version in the file)."
-        )
-    try:
-        return PolicyConfig.from_dict(header["config"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{where} holds no valid config: {err}. Restore it or retrain.") from err
-
-
-def _tensors(data: bytes, weights_path: Path) -> dict[str, torch.Tensor]:
-    try:
-        return load_tensors(data)
+        tensors = load_tensors(checked.data)
     except Exception as err:  # safetensors raises its own SafetensorError, and others on odd bytes
-        raise CheckpointError(
-            f"{weights_path} is not a readable safetensors file ({err}): it is damaged or of another "
-            f"format. Restore it, or {_TRAIN_HINT}."
-        ) from err
+        raise unreadable(checkpoint_paths(path)[0], err) from err
+    return tensors, checked.header, cfg
 
 
 def _check_fit(cfg: PolicyConfig, shapes: dict[str, tuple[int, ...]], what: str) -> None:
     """Raise CheckpointError naming the keys where `shapes` differs from what `cfg` builds."""
     with torch.random.fork_rng(devices=[]), torch.device("meta"):
         expected = {k: tuple(v.shape) for k, v in make_policy(cfg).state_dict().items()}
-    missing = sorted(set(expected) - set(shapes))
-    unexpected = sorted(set(shapes) - set(expected))
-    wrong = [
-        f"{k}: {shapes[k]} vs {expected[k]}" for k in sorted(set(shapes) & set(expected)) if shapes[k] != expected[k]
-    ]
-    if missing or unexpected or wrong:
-        parts = []
-        for label, items in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatches", wrong)):
-            if items:
-                shown = ", ".join(items[:8]) + (f" and {len(items) - 8} more" if len(items) > 8 else "")
-                parts.append(f"{label}: {shown}")
-        raise CheckpointError(
-            f"{what} and the config disagree (kind={cfg.kind}, layers={cfg.layers}, d_model={cfg.d_model}, "
-            f"ffn={cfg.ffn}, heads={cfg.heads}); {'; '.join(parts)}. They belong to another architecture: "
-            "load them with the config they were saved with."
-        )
+    check_fit(cfg.to_dict(), expected, shapes, what)
 
 
 def main(argv=None) -> int:

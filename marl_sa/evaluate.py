@@ -32,7 +32,9 @@ marl_sa.airspace), else 4 h of simulated time. Outputs in ``--out``:
 - ``logs/worker-<k>.log``: what BlueSky printed in each worker.
 
 Exit status: 0 when every row of episodes.csv is ok; 1 when any row failed (its status says why) or a
-policy could not be loaded; 2 for bad arguments or input; 130 when interrupted (rerun to resume). Worker
+policy could not be loaded in BlueSky; 2 for bad arguments or input, a --policy checkpoint that cannot be loaded
+among them (its files, header, SHA-256 and shapes are checked before any worker starts); 130 when interrupted
+(rerun to resume). Worker
 processes die with the evaluation: killing it leaves none behind.
 """
 
@@ -61,6 +63,7 @@ import numpy as np
 from tqdm import tqdm
 
 from marl_sa import airspace
+from marl_sa.policy_file import CheckpointError, check_policy
 from marl_sa.procs import die_with_parent
 from marl_sa.scenarios import MAX_EPISODES, write_set
 
@@ -209,6 +212,18 @@ def resolve_policies(specs: Sequence[str], seeds: Sequence[str] = ()) -> list[Po
     if dup:
         raise UsageError(f"--policy: two policies would both be called {dup[0]!r}; name them with TAG=PATH")
     return out
+
+
+def check_policy_files(policies: Sequence[Policy]) -> None:
+    """Refuse a checkpoint that the plugin could not load, before any worker starts: its files, its header and
+    JSON, the layout and SHA-256 of its weights and their shapes against its config, all read without torch
+    (marl_sa.policy_file). What only torch can judge (the config's own rules) is found by the worker."""
+    for p in policies:
+        if p.spec not in BASELINES:
+            try:
+                check_policy(p.spec)
+            except CheckpointError as err:
+                raise UsageError(f"--policy {p.label}: {err}") from None
 
 
 def find_scenarios(patterns: Iterable[str]) -> list[Path]:
@@ -852,7 +867,7 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
         policy = group[0][0]
         model = None
         if policy.spec not in BASELINES:
-            from marl_sa.checkpoint import CheckpointError, load_policy
+            from marl_sa.checkpoint import load_policy
 
             try:
                 model = load_policy(policy.spec)[0].eval()
@@ -965,6 +980,7 @@ def evaluate(args) -> int:
     if any(not re.fullmatch(r"[A-Za-z0-9_.-]+", x) for x in seeds) or len(set(seeds)) != len(seeds):
         raise UsageError(f"--seeds {args.seeds}: expected distinct names or numbers, comma-separated (0,1,2)")
     policies = resolve_policies(args.policy, seeds)
+    check_policy_files(policies)
     patterns = list(args.scenarios or [])
     # Checked before --cases writes its scenario files: a refused run leaves nothing behind.
     max_workers = WORKERS_PER_CORE_MAX * (os.cpu_count() or 1)

@@ -104,13 +104,13 @@ def test_tensor_file_from_another_save(tmp_path):
     [
         ("{not json", "not valid JSON"),
         ("[1, 2]", "not a marl-sa checkpoint header"),
-        (json.dumps({"format": "marl-sa-policy", "version": 1, "config": {"kind": "lstm"}}), "no valid config"),
+        (lambda saved: json.dumps(dict(saved, config={"kind": "lstm"})), "no valid config"),  # the hash matches
         (json.dumps({"format": "marl-sa-policy", "version": 99, "config": {}}), "version 99"),
     ],
 )
 def test_bad_json(tmp_path, text, match):
     _, header = saved(tmp_path)
-    header.write_text(text)
+    header.write_text(text(json.loads(header.read_text())) if callable(text) else text)
     with pytest.raises(CheckpointError, match=match):
         load_policy(tmp_path / "p")
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import math
 import os
 import re
@@ -409,10 +410,49 @@ def test_missing_checkpoint_fails_fast_with_one_line(tmp_path):
     assert time.perf_counter() - t0 < 15.0  # no BlueSky was started
 
 
+PARENT_CHECK = r'''
+import contextlib, io, json, sys, time
+from marl_sa import evaluate as E
+args = json.loads(sys.argv[1])
+E.check_policy_files(E.resolve_policies(["none", args["good"]]))
+said = {}
+for name, path in args["bad"]:
+    err = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stderr(err):
+        code = E.main(["--policy", "none", path, "--cases", "a", "--episodes", "1", "--out", args["out"]])
+    said[name] = (code, err.getvalue(), time.perf_counter() - t0)
+print(json.dumps({"said": said, "torch": "torch" in sys.modules}))
+'''
+
+
+def test_a_policy_bluesky_cannot_load_is_refused_in_the_parent_without_torch(tmp_path):
+    """Truncated, another hash, bad JSON, shapes of another config, not a checkpoint: each one line, exit 2, in
+    well under a second, nothing written, no BlueSky started, and torch never imported."""
+    from .test_policy_file import SAYS, refusals
+
+    bad = refusals(tmp_path)
+    out = tmp_path / "out"
+    args = {"good": str(REPO / "checkpoints" / "transformer-1"), "bad": [(n, f"{n}={p}") for n, p in bad],
+            "out": str(out)}
+    proc = subprocess.run([sys.executable, "-c", PARENT_CHECK, json.dumps(args)], capture_output=True, text=True,
+                          timeout=120, env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["torch"] is False
+    for name, path in bad:
+        code, err, wall_s = result["said"][name]
+        assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1, (name, err)
+        assert err.startswith(f"error: --policy {name}: ") and SAYS[name] in err, (name, err)
+        assert str(Path(path).parent) in err, (name, err)  # it names the file
+        assert wall_s < 1.0, (name, wall_s)
+    assert not out.exists()
+
+
 def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, bluesky_workdir):
     """--cases generates files into OUT/scenarios; a route-less aircraft runs to --time-limit; a trained-format
-    checkpoint advises through the plugin; one the plugin cannot load is reported, with no rows, while the
-    other policies run."""
+    checkpoint advises through the plugin; one the plugin cannot load, though its files pass the parent's
+    checks, is reported, with no rows, while the other policies run."""
     from marl_sa import checkpoint
     from marl_sa.policy import PolicyConfig, make_policy
 
@@ -422,17 +462,18 @@ def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, b
     checkpoint.save_policy(run / "policy", make_policy(cfg), cfg)
     loiter = tmp_path / "loiter.scn"
     loiter.write_text("00:00:00.00>CRE L1 EC35 0.0 0.0 90 1500 100\n")
-    garbage = tmp_path / "garbage.safetensors"
-    garbage.write_text("not a checkpoint")
+    # Heads that do not divide d_model: the shapes and the hash are right, only PolicyConfig (torch's side) refuses.
+    _, header = checkpoint.save_policy(tmp_path / "garbage", make_policy(cfg), cfg)
+    header.write_text(header.read_text().replace('"heads": 4', '"heads": 5'))
     out = tmp_path / "out"
-    proc = run_cli("--policy", "none", str(run), str(garbage), "--cases", "c", "--episodes", "1", "--seed", "3",
-                   "--scenarios", str(loiter), "--time-limit", "120", "--workers", "1", "--out", str(out),
-                   "--bluesky-dir", str(bluesky_workdir))
+    proc = run_cli("--policy", "none", str(run), str(tmp_path / "garbage.safetensors"), "--cases", "c",
+                   "--episodes", "1", "--seed", "3", "--scenarios", str(loiter), "--time-limit", "120",
+                   "--workers", "1", "--out", str(out), "--bluesky-dir", str(bluesky_workdir))
     assert proc.returncode == E.EXIT_FAILED, proc.stderr
     assert "policy garbage could not be loaded" in proc.stderr
     said = proc.stderr.split("policy garbage could not be loaded")[1]
-    assert "garbage.json is missing" in said and "keeping policy" not in said
-    assert said.rstrip().endswith("baselines instead."), said  # the hint whole, not clipped
+    assert "must be divisible by heads (5)" in said and "keeping policy" not in said
+    assert said.rstrip().endswith("Restore it or retrain."), said  # the hint whole, not clipped
     assert (out / "scenarios" / "c_3_0.scn").exists()
     rows = {(r["policy"], r["scenario"]): r for r in E.read_rows(out / "episodes.csv")}
     assert sorted(rows) == [(p, s) for p in ("none", "transformer-1-s0") for s in ("c_3_0", "loiter")]
