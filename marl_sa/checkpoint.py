@@ -109,7 +109,7 @@ def save_training_state(
     weights_path, json_path = checkpoint_paths(path)
     weights_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(weights_path, _self_describing(tensors, STATE_FORMAT, header))
-    # The pair an older marl-sa saved here, and its save's leftovers (which `_read_pair` may have needed until
+    # The pair an older marl-sa saved here, and its save's leftovers (which `read_checked` may have needed until
     # now), are superseded.
     if format_of(json_path) == STATE_FORMAT:
         json_path.unlink(missing_ok=True)
