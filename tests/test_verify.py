@@ -1,0 +1,89 @@
+"""marl_sa.verify: rows of an evaluation folder flown again must come out the same, and a changed row is named."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+
+import numpy as np
+import pytest
+
+from marl_sa import evaluate as ev
+from marl_sa import verify
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results") / "eval"
+    code = ev.main(["--policy", "tf=checkpoints/transformer-1", "none", "--cases", "a", "--episodes", "2",
+                    "--backend", "fast", "--crosscheck", "0", "--no-tracks", "--time-limit", "300", "--out", str(out)])
+    assert code == ev.EXIT_OK
+    return out
+
+
+def _copy(results, tmp_path):
+    folder = tmp_path / "copy"
+    shutil.copytree(results, folder)
+    return folder
+
+
+def _rewrite(folder, change):
+    rows = ev.read_rows(folder / "episodes.csv")
+    change(rows)
+    with open(folder / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(ev.COLUMNS))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_every_row_of_a_fresh_folder_comes_out_the_same(results, capsys):
+    assert verify.main([str(results), "--rows", "2"]) == verify.EXIT_OK
+    said = capsys.readouterr().out
+    assert "4 of 4 rows" in said and said.count(": same") == 4
+
+
+def test_a_changed_metric_is_named_and_fails_the_exit_status(results, tmp_path, capsys):
+    folder = _copy(results, tmp_path)
+
+    def change(rows):
+        tf = next(r for r in rows if r["policy"] == "tf")
+        tf["speed_adherence"] = str(float(tf["speed_adherence"]) + 0.048)
+
+    _rewrite(folder, change)
+    assert verify.main([str(folder), "--rows", "2", "--policy", "tf"]) == verify.EXIT_DIFFERED
+    said = capsys.readouterr().out
+    assert "DIFFERS: speed_adherence: committed" in said and "1 of 2 rows" in said
+
+
+def test_a_row_whose_scenario_file_is_gone_is_flown_from_the_generator(results, tmp_path, capsys):
+    folder = _copy(results, tmp_path)
+    shutil.rmtree(folder / "scenarios")
+    _rewrite(folder, lambda rows: [r.update(path=f"/nowhere/{r['scenario']}.scn") for r in rows])
+    assert verify.main([str(folder), "--rows", "1", "--policy", "none"]) == verify.EXIT_OK
+    assert "1 of 1 rows" in capsys.readouterr().out
+
+
+def test_a_gone_checkpoint_is_a_differing_row_not_a_traceback(results, tmp_path, capsys):
+    folder = _copy(results, tmp_path)
+    _rewrite(folder, lambda rows: [r.update(policy_spec="/nowhere/policy.safetensors") for r in rows
+                                   if r["policy"] == "tf"])
+    assert verify.main([str(folder), "--rows", "1", "--policy", "tf"]) == verify.EXIT_DIFFERED
+    assert "its checkpoint /nowhere/policy.safetensors is gone" in capsys.readouterr().out
+
+
+def test_rows_are_drawn_per_column_and_seed_without_replacement():
+    rows = [dict(policy=p, weights_seed=s, status="ok", scenario=f"x{i}") for p in "ab" for s in ("0", "1")
+            for i in range(5)]
+    rows.append(dict(policy="a", weights_seed="0", status="failed: x", scenario="bad"))
+    got = verify.pick_rows(rows, 2, np.random.default_rng(0))
+    keys = [(r["policy"], r["weights_seed"]) for r in got]
+    assert sorted(set(keys)) == [("a", "0"), ("a", "1"), ("b", "0"), ("b", "1")]
+    assert all(keys.count(k) == 2 for k in set(keys)) and all(r["status"] == "ok" for r in got)
+    assert len({id(r) for r in got}) == len(got)
+
+
+def test_usage_errors_are_one_line(tmp_path, capsys):
+    assert verify.main([str(tmp_path)]) == verify.EXIT_USAGE
+    assert verify.main([str(tmp_path), "--rows", "0"]) == verify.EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error: ") for line in err)
