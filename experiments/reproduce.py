@@ -9,7 +9,7 @@ updates, envs, horizon and any other setting of the trainer) is trained with
 policy is evaluated in BlueSky with ``python -m marl_sa.evaluate`` on cases a, b, c and the training
 sector beside the ``none`` and ``mvp`` baselines; the paper's results table (tab:model-safety) is written
 to OUT/evaluate/summary.md and its training-curves figure (fig:training-metrics) to OUT/curves.png.
-``--scale reduced`` overrides updates/envs/horizon with what this 2-core machine trains in an afternoon.
+``--scale reduced`` overrides updates/envs/horizon with a smaller budget (``REDUCED``) for a quick pass.
 """
 
 from __future__ import annotations

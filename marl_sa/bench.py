@@ -79,8 +79,9 @@ def _child(args) -> None:
 
     plan = bench_plan(args.aircraft)
     plain = EnvConfig(plan=plan)
-    # The same BlueSky with its own conflict detection on (ASAS ON, 5 NM, 120 s), as notes/bluesky.md measured:
-    # one env (a process has one), its settings swapped before the reset that applies them.
+    # The same BlueSky with its own conflict detection on (ASAS ON, 5 NM, 120 s), for reference: the raw rate the
+    # environment's settings (ASAS off, sim.SimSettings) start from. One env (a process has one), its settings
+    # swapped before the reset that applies them.
     with_asas = EnvConfig(plan=plan, settings=SimSettings(asas=True))
     env = SeparationEnv(plain, seed=0, workdir=args.workdir)
     bs = env._sim.bs

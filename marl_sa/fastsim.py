@@ -825,7 +825,7 @@ class FastVectorEnv:
     def _fly(self, sub) -> None:
         """Traffic.update of the aircraft in the air in ``sub`` (a slice of all environments, or indices)."""
         # Only the slots in the air (about a sixth of them in the training sector): flying every slot, empty ones
-        # harmlessly, saved the gathers at 4 environments (2% of the step) and cost a third of it at 128.
+        # harmlessly, saves the gathers at a few environments and costs far more at many (docs/performance.md).
         n_s = self.n_slots
         envs = self._all if isinstance(sub, slice) else sub
         flat = (envs[:, None] * n_s + np.arange(n_s))[self._active[envs]]  # env-major

@@ -26,9 +26,10 @@ class RewardConfig:
 
     The paper gives only the NMAC penalty (100) and v_min = 0 (hovering VTOL aircraft). alpha_v = 1 is
     implied by its returns: about 83 at gamma = 0.99 means about 0.83 per step, reachable only with a
-    speed term of scale 1. L and the other alphas it does not give: a 120 s look-ahead matches BlueSky's
-    DTLOOK-style conflict horizon used in notes/training.md, and alpha_conflict = alpha_los = 1 keep each
-    penalty term in [0, 1] like the speed term. The separation minima are the paper's (units.py).
+    speed term of scale 1. L and the other alphas it does not give: 120 s is our choice of look-ahead, the
+    one this project also gives BlueSky's own conflict detection (DTLOOK, `sim.SimSettings.lookahead_s`),
+    and alpha_conflict = alpha_los = 1 keep each penalty term in [0, 1] like the speed term. The
+    separation minima are the paper's (units.py).
     """
 
     lookahead_s: float = 120.0  # L: conflict look-ahead horizon

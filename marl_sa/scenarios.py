@@ -16,8 +16,8 @@ from pathlib import Path
 from marl_sa.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
 
 EXIT_USAGE = 2
-# One set's worth: the paper scores 1000 episodes per case, and 100 times that is about 0.5 GB of files and
-# several minutes of writing. A mistyped count beyond it would fill the disk, one file at a time, unannounced.
+# The paper scores 1000 episodes per case; 100 times that is more than any run needs (its size on disk:
+# docs/performance.md). A mistyped count beyond it would fill the disk, one file at a time, unannounced.
 MAX_EPISODES = 100_000
 
 
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--case", required=True, choices=CASES, help="which sector structure")
     parser.add_argument("--episodes", required=True, type=int, metavar="N",
-                        help=f"number of files, 1 <= N <= {MAX_EPISODES} (about 5 kB each)")
+                        help=f"number of files, 1 <= N <= {MAX_EPISODES}")
     parser.add_argument("--seed", type=int, default=0, help="seed of the set, >= 0 (default 0)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR",
                         help="output folder, created if missing; files of the same names are replaced")
