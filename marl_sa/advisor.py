@@ -126,8 +126,8 @@ def _torch_threads() -> int:
     """Torch threads for advising: 1 unless ``MARL_SA_TORCH_THREADS`` says otherwise.
 
     One advisory cycle is a small batch once a simulated second, and BlueSky nodes and evaluation workers
-    run side by side: measured on a loaded 2-core machine, a 100-aircraft cycle took 49 ms on one thread
-    and 359 ms on two (threads waiting for each other), a 1-aircraft one 0.5 ms against 109 ms.
+    run side by side: on a loaded machine two threads wait for each other and a cycle takes several times
+    longer than on one (docs/performance.md).
     """
     value = os.environ.get("MARL_SA_TORCH_THREADS", "1")
     try:

@@ -250,8 +250,8 @@ class EncoderLayer(nn.Module):
 
         One query per sequence: a softmax per sequence over the packed keys (seg[m] = sequence of token m)
         needs no padded [B, S] grid, which for one query costs more in zero fills and copies than the
-        arithmetic; measured here 1.4x to 1.6x faster than `scaled_dot_product_attention` on the grid for a
-        whole PPO minibatch step (experiments/bench_update.py). Every sequence holds its `[CLS]` key, so
+        arithmetic: faster than `scaled_dot_product_attention` on the grid for a whole PPO minibatch step
+        (experiments/bench_update.py; docs/performance.md). Every sequence holds its `[CLS]` key, so
         no softmax is empty.
         """
         d = x.shape[1]

@@ -8,8 +8,8 @@ Threads: the update is a long series of small operations, bound by per-op overhe
 and each multi-threaded op ends in a barrier that waits for every thread. Call `torch.set_num_threads(2)`
 once before training on a 2-core machine the trainer has to itself (the caller's job, not this module's),
 and `torch.set_num_threads(1)` when other processes keep the cores busy (BlueSky workers stepping during
-the update, other jobs): measured here at a load average of about 8 on 2 cores, 2 threads ran the update
-20 to 40 times slower than 1 thread, every barrier waiting for a descheduled thread.
+the update, other jobs): on an oversubscribed machine every barrier waits for a descheduled thread, and 2
+threads run the update many times slower than 1 (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class NonFiniteLossError(FloatingPointError):
 
 def make_optimizer(model: nn.Module, cfg: PPOConfig) -> torch.optim.Adam:
     """Adam with the config's learning rate and epsilon, in its fused implementation where torch has it
-    (measured 2.5x faster than `foreach` for this model's step on CPU: 0.4 against 1.0 ms)."""
+    (faster than `foreach` for this model's step on CPU: docs/performance.md)."""
     params = [p for p in model.parameters() if p.requires_grad]
     try:
         return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, fused=True)

@@ -80,13 +80,12 @@ LIMITS = {
     "seed": (0, 2**32 - 1),  # numpy's SeedSequence takes no negative seed
     "threads": (1, 256),  # more than the cores never helped; 100000 crashed torch's thread pool
 }
-# Memory per rollout row (one agent, one second), measured 1342 B with 19 intruders: its intruder features twice
-# (as observed, then padded into the batch: 29 B per intruder each) and about 320 B of keys and scalars.
+# The memory check's model, rounded up from measured sizes (docs/performance.md): a rollout row (one agent, one
+# second) holds its intruder features twice (as observed, then padded into the batch) and fixed keys and scalars.
 ROW_FIXED_BYTES = 320
-# Memory per environment besides the rollout: a BlueSky worker process (measured 293 MB resident after 600 s)
-# or the fast backend's share of its arrays (measured 21 kB).
+# Per environment besides the rollout: a BlueSky worker process, or the fast backend's share of its arrays.
 ENV_BYTES = {"bluesky": 300_000_000, "fast": 64_000}
-BASE_BYTES = 500_000_000  # the trainer with torch, at its smallest (measured 350 MB resident)
+BASE_BYTES = 500_000_000  # the trainer with torch, at its smallest
 
 
 @dataclass
@@ -104,9 +103,9 @@ class Args:
     backend: str = "bluesky"  # bluesky (the real simulator, one process per env) or fast (NumPy)
     case: str = "training"  # the airspace trained on
     # BlueSky backend: environment 0 in the trainer's process (auto: when the environments are no more than the
-    # cores, where it measured faster; no: every environment in a worker, each with a step timeout).
+    # cores, where it is faster, docs/performance.md; no: every environment in a worker, each with a step timeout).
     env_in_process: str = "auto"
-    threads: int = 1  # torch threads: BlueSky's env workers share the cores; --backend fast: 2 measured faster (README)
+    threads: int = 1  # torch threads: BlueSky's env workers share the cores (ppo.py says when 2 pay)
     compile: bool = False  # torch.compile the transformer's encoder layers (policy.compile_encoder)
     # Where the network runs (policy.DEVICES; auto: cuda where torch sees a GPU). The CPU by default: a same-seed
     # run repeats bit for bit there, on any machine.
@@ -226,9 +225,9 @@ def parse_args(argv=None) -> Args:
                         "--envs is no more than the cores; the batches are the same either way)")
     p.add_argument("--threads", type=int, default=Args.threads, help="torch threads, 1 to 256")
     p.add_argument("--compile", action="store_true",
-                   help="torch.compile the transformer's encoder layers: a faster PPO update at --threads 1 "
-                        "(measured 1.12x; 0.97x at 2 threads), the same arithmetic up to rounding; needs a C++ "
-                        "compiler; the first update compiles for some seconds")
+                   help="torch.compile the transformer's encoder layers: a faster PPO update at --threads 1, "
+                        "not at 2; the same arithmetic up to rounding; needs a C++ compiler; the first update "
+                        "compiles first")
     p.add_argument("--device", choices=DEVICES, default=Args.device,
                    help="where the network runs, for the rollout's forward passes and the PPO update: cpu (the "
                         "default), cuda, or auto (cuda where torch sees a GPU, else cpu). A runtime choice: "
@@ -491,9 +490,9 @@ def make_vector_env(args: Args, seed: int):
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
 
-        # Environment 0 in this process where the workers would otherwise fill every core: the same batches,
-        # and measured 1.08x the rollout steps/s with 2 envs on 2 cores (1.01x with 8: no gain once the cores
-        # are oversubscribed anyway), experiments/bench_polling.py.
+        # Environment 0 in this process where the workers would otherwise fill every core: the same batches, and
+        # more rollout steps/s while the cores are not oversubscribed (experiments/bench_polling.py;
+        # docs/performance.md).
         auto = args.envs <= len(os.sched_getaffinity(0))
         return VectorEnv(args.envs, seed, config, in_process={"yes": True, "no": False}.get(args.env_in_process, auto))
     if args.backend == "fast":

@@ -1,4 +1,4 @@
-"""Re-fly rows of an evaluation folder and check that today's code and files give them again, exactly.
+"""Re-fly rows of an evaluation folder and check that the current code and files give them again, exactly.
 
     python -m marl_sa.verify experiments/results [--rows 2] [--seed 0] [--policy TAG...]
 
