@@ -85,6 +85,7 @@ STALL_STEPS = 200  # steps without simulated time advancing: the file held or qu
 PROGRESS_S = 5.0
 WALL_GUARD_BASE_S, WALL_GUARD_PER_COMMAND_S = 120.0, 0.01
 BASELINES = ("none", "mvp")
+DEVICES = ("cpu", "cuda", "auto")  # marl_sa.policy.DEVICES, named here so that the command line needs no torch
 # A file that sets up BlueSky's own conflict detection or resolution runs in a BlueSky of its own, started
 # for it and retired after it: BlueSky's reset leaves some of that state behind (MVP's RMETHH/RMETHV switches
 # live on the resolver and survive a reset; measured on super16.scn: LoS 4 s in a fresh BlueSky, 7,510 s
@@ -893,7 +894,7 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
                  f"{_float(row['los_time_s']):.0f} s, adherence {_float(row['speed_adherence']):.3f}, density "
                  f"{_float(row['density']):.0f} (fast)")
 
-        fly(model, plans, case=case, stop_in_los=stop, sample_seed=sample_seed,
+        fly(model, plans, case=case, stop_in_los=stop, sample_seed=sample_seed, device=args.device,
             limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
             progress=finished)
     checkable = [(row, j) for row, j in fast_rows if row["actions"] != "sampled"]
@@ -989,6 +990,16 @@ def evaluate(args) -> int:
     if args.time_limit is not None and not 0 < args.time_limit <= MAX_TIME_LIMIT_S:
         raise UsageError(f"--time-limit must be positive seconds, at most {MAX_TIME_LIMIT_S:.0f} (a week), "
                          f"got {args.time_limit:g}")
+    if args.device == "cuda" and args.backend == "bluesky":
+        raise UsageError("--device cuda: with --backend bluesky the policy runs inside the BlueSky plugin, on the "
+                         "CPU; give --backend fast for cuda, or --device cpu")
+    if args.device != "cpu" and args.backend == "fast":
+        from marl_sa.policy import resolve_device  # torch, for a device other than the CPU only
+
+        try:
+            resolve_device(args.device)
+        except ValueError as err:
+            raise UsageError(f"--device: {err}") from None
     if args.cases:
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()]
@@ -1410,6 +1421,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crosscheck", type=int, default=None, metavar="K",
                    help="with --backend fast: replay K of its episodes in BlueSky, which must agree on every one "
                         "(default 2%%, at least 3; 0: none); a mismatch fails the run's exit status")
+    p.add_argument("--device", choices=DEVICES, default="cpu",
+                   help="with --backend fast: where the policy's batched forward pass runs: cpu (the default), cuda, "
+                        "or auto (cuda where torch sees a GPU, else cpu). With --backend bluesky the policy runs "
+                        "inside the BlueSky plugin, on the CPU: cuda is refused there and auto is the CPU")
     p.add_argument("--seeds", default="", metavar="0,1,2",
                    help="weight seeds of the checkpoint paths that hold {seed}: each becomes one column evaluated "
                         "with every seed's weights (rows say which in weights_seed); its cells are over episodes "

@@ -885,6 +885,31 @@ def test_the_fast_backend_refuses_what_it_cannot_fly(tmp_path, capsys):
         assert code == E.EXIT_USAGE and says in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_device_reaches_the_fast_backend_and_bluesky_refuses_cuda(tmp_path, monkeypatch, capsys):
+    import torch
+
+    from marl_sa import evaluate_fast
+    from marl_sa.policy import DEVICES
+
+    assert E.DEVICES == DEVICES
+    flown = []
+    monkeypatch.setattr(evaluate_fast, "fly", lambda model, plans, **kw: flown.append(
+        (model is not None, len(plans), kw["device"])) or [])
+    code = E.main(["--policy", "none", f"tf={REPO / 'checkpoints' / 'transformer-1'}", "--cases", "a", "--episodes",
+                   "2", "--backend", "fast", "--device", "auto", "--crosscheck", "0", "--out", str(tmp_path / "fast")])
+    assert code == E.EXIT_OK, capsys.readouterr().err
+    assert sorted(flown) == [(False, 2, "auto"), (True, 2, "auto")]
+    refusals = [(["--device", "cuda"], "inside the BlueSky plugin, on the CPU")]
+    if not torch.cuda.is_available():
+        refusals.append((["--device", "cuda", "--backend", "fast"], "sees no CUDA device"))
+    for flags, says in refusals:
+        out = tmp_path / "out"
+        code = E.main(["--policy", "none", "--cases", "a", "--episodes", "1", "--out", str(out), *flags])
+        err = capsys.readouterr().err
+        assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1 and says in err, err
+        assert not out.exists()
+
+
 def _fast_and_bluesky(tmp_path, bluesky_workdir, policies, cases, episodes, crosscheck):
     out = tmp_path / "fast"
     code = E.main(["--policy", *policies, "--cases", cases, "--episodes", str(episodes), "--backend", "fast",
