@@ -1238,7 +1238,8 @@ def summary_table(ok: pd.DataFrame, policies: Sequence[str]) -> pd.DataFrame:
     rng = np.random.default_rng(0)
     cells = {key: _cell(episodes, rng) for key, episodes in counted.groupby(["slot", "policy"], observed=True)}
     every = pd.MultiIndex.from_product([range(len(slots)), policies], names=["slot", "policy"])
-    wide = pd.DataFrame.from_dict(cells, orient="index", columns=list(CELL_COLUMNS)).reindex(every).unstack("policy")
+    wide = pd.DataFrame.from_dict(cells, orient="index", columns=list(CELL_COLUMNS), dtype=float)
+    wide = wide.reindex(every).unstack("policy")
     wide.columns = [f"{p}/{column}" for column, p in wide.columns]
     counts = [f"{p}/{c}" for p in policies for c in ("episodes", "seeds")]
     wide[counts] = wide[counts].fillna(0).astype(int)
