@@ -665,12 +665,24 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def recorded_path(path: str | Path) -> str:
+    """A file as a row records it: relative to the working directory where it lies under it, so that a
+    committed results folder names the committed checkpoints and scenarios wherever the repository is cloned
+    (``python -m marl_sa.verify`` flies such rows again); absolute otherwise, and a baseline's name as it is."""
+    if str(path).lower() in BASELINES:
+        return str(path)
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str) -> dict:
     row = {c: "" for c in COLUMNS}
     row.update(policy=policy.tag, weights_seed=policy.seed, scenario=scenario.name, case=scenario.case,
                seed=_fmt(scenario.seed), index=_fmt(scenario.index), nominal_density=_fmt(scenario.nominal_density),
                status=status, time_limit_s=_fmt(float(job["time_limit_s"])),
-               policy_spec=policy.spec, path=str(scenario.path), actions=job["actions"],
+               policy_spec=recorded_path(policy.spec), path=recorded_path(scenario.path), actions=job["actions"],
                backend=job.get("backend", "bluesky"),
                stop_in_los="on" if job["stop_in_los"] else "off")
     if result is not None:
@@ -1026,7 +1038,7 @@ def evaluate(args) -> int:
         choice = {(r["policy"], r["weights_seed"]): r["actions"] for r in done_rows if r["actions"]}
         for p in policies:
             key = (p.tag, p.seed)
-            if key in known and known[key] != p.spec:
+            if key in known and known[key] not in (p.spec, recorded_path(p.spec)):
                 raise UsageError(f"{rows_path} already has policy {p.label!r} from {known[key]}; name this one "
                                  f"differently with --policy OTHER={p.spec}")
             now = "sampled" if args.sample else "greedy"

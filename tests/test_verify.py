@@ -87,3 +87,12 @@ def test_usage_errors_are_one_line(tmp_path, capsys):
     assert verify.main([str(tmp_path), "--rows", "0"]) == verify.EXIT_USAGE
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error: ") for line in err)
+
+
+def test_rows_name_the_files_relative_to_the_working_directory(results):
+    rows = ev.read_rows(results / "episodes.csv")
+    tf = next(r for r in rows if r["policy"] == "tf")
+    assert tf["policy_spec"] == "checkpoints/transformer-1/policy.safetensors"
+    none = next(r for r in rows if r["policy"] == "none")
+    assert none["policy_spec"] == "none"
+    assert ev.recorded_path("/") == "/"
