@@ -176,15 +176,7 @@ class VectorEnv:
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
                  step_timeout_s: float = 300.0, spin_s: float = SPIN_S, in_process: bool = False):
-        if n_envs < 1:
-            raise ValueError("n_envs must be at least 1")
-        self.n_envs = n_envs
-        self.config = config or EnvConfig()
-        self.step_timeout_s = step_timeout_s
-        seeds = np.random.SeedSequence(seed).generate_state(n_envs)  # one stream per environment
-        self.seeds = [int(s) for s in seeds]
-        self._closed = False
-        self._failed: str | None = None  # after a WorkerError the workers are out of step: refuse to go on
+        self._init_lockstep(n_envs, seed, config, step_timeout_s)
         self._local: _Server | None = None  # environment 0 when in_process
         self._pending = None  # the command sent to the in-process environment, run when its answer is taken
         remote = range(1 if in_process else 0, n_envs)
@@ -203,8 +195,6 @@ class VectorEnv:
             # One poll object per pipe, made once: multiprocessing's own wait() builds a selector every call.
             self._pollers[k] = select.poll()
             self._pollers[k].register(parent.fileno(), select.POLLIN)  # POLLHUP and POLLERR come unasked
-        self._episode = np.zeros(n_envs, dtype=np.int64)
-        self._rows: list[int] | None = None  # batch rows per environment; None until reset()
         if in_process:  # after the workers' start, so that the BlueSky starts overlap
             from marl_sa.env import SeparationEnv
 
@@ -216,7 +206,23 @@ class VectorEnv:
                 raise
             self._local = _Server(env, self.seeds[0])
 
-    # --- protocol -----------------------------------------------------------------------------------
+    def _init_lockstep(self, n_envs: int, seed: int, config: EnvConfig | None, step_timeout_s: float) -> None:
+        """The state that reset() and step() keep, whatever carries the commands to the environments: a
+        subclass that replaces the transport (`_send`, `_recv`, `close`, `pids`) calls this instead of
+        ``__init__`` (marl_sa.ray_backend.RayVectorEnv)."""
+        if n_envs < 1:
+            raise ValueError("n_envs must be at least 1")
+        self.n_envs = n_envs
+        self.config = config or EnvConfig()
+        self.step_timeout_s = step_timeout_s
+        seeds = np.random.SeedSequence(seed).generate_state(n_envs)  # one stream per environment
+        self.seeds = [int(s) for s in seeds]
+        self._closed = False
+        self._failed: str | None = None  # after a WorkerError the workers are out of step: refuse to go on
+        self._episode = np.zeros(n_envs, dtype=np.int64)
+        self._rows: list[int] | None = None  # batch rows per environment; None until reset()
+
+    # --- protocol: the transport, `_send` then `_recv` for each environment --------------------------
     def _recv(self, k: int, timeout_s: float):
         if self._procs[k] is None:
             return self._run_local()
