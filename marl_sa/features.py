@@ -3,9 +3,8 @@
 Everything is SI: positions in m as (east, north), velocities in m/s, speeds (CAS) in m/s, headings in
 BlueSky's compass degrees (0 = north, clockwise). Scaling for the network is the policy's job, not ours.
 
-Ownship columns: [cas, cas - desired], the deviation signed (the paper's network takes its absolute value).
-
-Intruder columns, for ownship i and intruder j (the constants below name them):
+The columns are `marl_sa.obs_spec`'s, in its order: ownship [cas, cas - desired], the deviation signed (the
+paper's network takes its absolute value); intruder, for ownship i and intruder j,
     [d - r_nmac, d - r_pz, sin(theta), cos(theta), los, v_radial, v_tangential]
 with d the horizontal distance, theta the bearing of j relative to i's heading (dead ahead cos = 1, on
 the left sin = +1), los = 1.0 where d <= r_pz, and the relative velocity v_j - v_i projected on the radial
@@ -24,26 +23,37 @@ import numpy as np
 
 from marl_sa.geo import compass_to_math_rad
 from marl_sa.metrics import PairGeometry, as_xy
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
 from marl_sa.units import R_NMAC_M, R_PZ_M
 
-N_OWNSHIP_FEATURES = 2
-N_INTRUDER_FEATURES = 7
-# _pair_features writes (sin, v_tangential) and (cos, v_radial) as strided pairs of rows: the layout below
-# (v_tangential = sin + 4, v_radial = cos + 2) is part of that code, not only of the policy's inputs.
-COL_D_NMAC_M = 0
-COL_D_PZ_M = 1
-COL_SIN_BEARING = 2
-COL_COS_BEARING = 3
-COL_LOS = 4
-COL_V_RADIAL_MPS = 5
-COL_V_TANGENTIAL_MPS = 6
+
+def _two_rows(first: int, second: int) -> slice:
+    """Rows first then second (distinct) of an array as a basic slice: a view a ufunc can write to."""
+    step = second - first
+    stop = second + (1 if step > 0 else -1)
+    return slice(first, stop if stop >= 0 else None, step)
+
+
+# _pair_features computes (sin, v_tangential) in one ufunc call and (cos, v_radial) in another, each written to
+# its two columns wherever the spec puts them.
+_SIN_TANGENTIAL = _two_rows(Intruder.SIN_BEARING, Intruder.V_TANGENTIAL_MPS)
+_COS_RADIAL = _two_rows(Intruder.COS_BEARING, Intruder.V_RADIAL_MPS)
+# The columns ownship_columns and _pair_features write: a column the spec adds without its computation here would
+# be left as np.empty found it, so it is refused at import.
+_COMPUTED = ({Ownship.CAS_MPS, Ownship.SPEED_DEVIATION_MPS},
+             {Intruder.D_NMAC_M, Intruder.D_PZ_M, Intruder.LOS, Intruder.SIN_BEARING, Intruder.V_TANGENTIAL_MPS,
+              Intruder.COS_BEARING, Intruder.V_RADIAL_MPS})
+for _computed, _group in zip(_COMPUTED, (Ownship, Intruder), strict=True):
+    if _computed != set(_group):
+        raise RuntimeError(f"features computes the {_group.__name__} columns {sorted(c.name for c in _computed)}, "
+                           f"not obs_spec's {[c.name for c in _group]}: add the new ones' computation here")
 
 
 class IntruderBatch(NamedTuple):
     """Padded features of the intruders near each ownship (see `observe_within`)."""
 
-    ownship: np.ndarray  # (N, 2) float32: [cas, cas - desired] in m/s
-    intruders: np.ndarray  # (N, K, 7) float32: the intruder columns, zeros where padded
+    ownship: np.ndarray  # (N, OWNSHIP_DIM) float32: the ownship columns, m/s
+    intruders: np.ndarray  # (N, K, INTRUDER_DIM) float32: the intruder columns, zeros where padded
     mask: np.ndarray  # (N, K) bool: True where a real intruder sits
     index: np.ndarray  # (N, K) int64: the intruder's row j in the inputs, -1 where padded
 
@@ -72,15 +82,15 @@ def _ownship_features(cas: np.ndarray, desired: np.ndarray, dtype: type = np.flo
 
 
 def ownship_columns(cas_mps: np.ndarray, deviation_mps: np.ndarray, dtype: type = np.float32) -> np.ndarray:
-    """The ownship columns (N, 2) [cas, cas - desired] from cas_mps and deviation_mps = cas - desired (N,),
-    m/s (a caller that has the deviation already: the controller)."""
+    """The ownship columns (N, OWNSHIP_DIM) [cas, cas - desired] from cas_mps and deviation_mps = cas - desired
+    (N,), m/s (a caller that has the deviation already: the controller)."""
     # The deviation keeps its sign: the paper's network sees only |cas - desired| (the policy folds it,
     # `PolicyConfig.signed_speed_deviation`), but with the absolute value alone a policy at 95 kt 15 kt off
     # cannot tell a desired 80 kt from 110 kt, so the observation carries the information and the
     # network's config decides what it uses.
-    own = np.empty((cas_mps.shape[0], N_OWNSHIP_FEATURES), dtype=dtype)
-    own[:, 0] = cas_mps
-    own[:, 1] = deviation_mps
+    own = np.empty((cas_mps.shape[0], OWNSHIP_DIM), dtype=dtype)
+    own[:, Ownship.CAS_MPS] = cas_mps
+    own[:, Ownship.SPEED_DEVIATION_MPS] = deviation_mps
     return own
 
 
@@ -92,7 +102,7 @@ def _pair_features(
     r_nmac_m: float,
     dtype: type = np.float64,
 ) -> np.ndarray:
-    """Intruder columns, shape (7, ...), from rel (4, ...) = [dx_m, dy_m, dvx_mps, dvy_mps], the east/north
+    """Intruder columns, shape (INTRUDER_DIM, ...), from rel (4, ...) = [dx_m, dy_m, dvx_mps, dvy_mps], the east/north
     offsets and velocity differences of j relative to i, their horizontal distance d_m (...) =
     sqrt(dx * dx + dy * dy), and cos_sin_phi (2, ...), the cos/sin of the ownship's heading as a math angle.
 
@@ -110,18 +120,18 @@ def _pair_features(
     # Feature-major: each column is one contiguous write. At a few aircraft the calls, not the flops, cost,
     # so every product of the radial unit vector (ex, ey) with (sin phi, cos phi, dvx, dvy) is one call, and
     # the four projections are two: one of sums, one of differences, on strided rows of the products.
-    cols = np.empty((N_INTRUDER_FEATURES,) + d_m.shape, dtype=dtype)
-    np.subtract(d_m, r_nmac_m, out=cols[COL_D_NMAC_M])
-    np.subtract(d_m, r_pz_m, out=cols[COL_D_PZ_M])
-    np.less_equal(d_m, r_pz_m, out=cols[COL_LOS])
+    cols = np.empty((INTRUDER_DIM,) + d_m.shape, dtype=dtype)
+    np.subtract(d_m, r_nmac_m, out=cols[Intruder.D_NMAC_M])
+    np.subtract(d_m, r_pz_m, out=cols[Intruder.D_PZ_M])
+    np.less_equal(d_m, r_pz_m, out=cols[Intruder.LOS])
     q = np.concatenate((cos_sin_phi[::-1], rel[2:]))  # (4, ...): sin phi, cos phi, dvx, dvy
     prod = (e[:, None] * q[None]).reshape((8,) + d_m.shape)  # row 4 i + k: e_i q_k
     # The radial unit vector in the ownship's frame (x ahead, y to the left) is (cos theta, sin theta), no
     # arctan2 and no discontinuity; the tangential axis is (-ey, ex):
     #   sin theta = ey cos - ex sin  (rows 5 - 0)     v_tangential = ex dvy - ey dvx  (rows 3 - 6)
     #   cos theta = ex cos + ey sin  (rows 1 + 4)     v_radial     = ex dvx + ey dvy  (rows 2 + 7)
-    np.subtract(prod[5:2:-2], prod[0:7:6], out=cols[COL_SIN_BEARING:COL_V_TANGENTIAL_MPS + 1:4])
-    np.add(prod[1:3], prod[4:8:3], out=cols[COL_COS_BEARING:COL_V_RADIAL_MPS + 1:2])
+    np.subtract(prod[5:2:-2], prod[0:7:6], out=cols[_SIN_TANGENTIAL])
+    np.add(prod[1:3], prod[4:8:3], out=cols[_COS_RADIAL])
     return cols
 
 
@@ -144,7 +154,7 @@ def _features_of_pairs(
     r_nmac_m: float,
     dtype: type = np.float64,
 ) -> np.ndarray:
-    """Intruder columns (7, ...) of the pairs (own, other), index arrays that broadcast together."""
+    """Intruder columns (INTRUDER_DIM, ...) of the pairs (own, other), index arrays that broadcast together."""
     # Gathering 1-D columns is several times faster than gathering rows of the (N, 2) arrays.
     state = np.concatenate((pos, vel), axis=1).T  # (4, N): x, y, vx, vy
     rel = state[:, other] - state[:, own]
@@ -167,9 +177,9 @@ def observe(
     pos_m (N, 2) m and vel_mps (N, 2) m/s as (east, north); heading_deg (N,) compass deg (0 = north,
     clockwise); cas_mps, desired_cas_mps (N,) m/s; r_pz_m, r_nmac_m in m.
 
-    Returns (ownship, intruders), float64: ownship (N, 2) = [cas, cas - desired] in m/s; intruders
-    (N, N-1, 7), for ownship i the other aircraft j in ascending index order, with the module's columns
-    [d - r_nmac (m), d - r_pz (m), sin(theta), cos(theta), los (0/1), v_radial (m/s), v_tangential (m/s)].
+    Returns (ownship, intruders), float64: ownship (N, OWNSHIP_DIM) = [cas, cas - desired] in m/s; intruders
+    (N, N-1, INTRUDER_DIM), for ownship i the other aircraft j in ascending index order, with the module's
+    columns [d - r_nmac (m), d - r_pz (m), sin(theta), cos(theta), los (0/1), v_radial (m/s), v_tangential (m/s)].
     Finite for every finite input (coordinates below 1e150 m), coincident (d = 0) and hovering aircraft
     included.
     """
@@ -178,7 +188,7 @@ def observe(
     own = np.arange(n)[:, None]  # (N, 1)
     slot = np.arange(max(n - 1, 0))[None, :]  # (1, N-1)
     other = slot + (slot >= own)  # (N, N-1): j in ascending order, skipping i
-    cols = _features_of_pairs(pos, vel, heading, own, other, r_pz_m, r_nmac_m)  # (7, N, N-1)
+    cols = _features_of_pairs(pos, vel, heading, own, other, r_pz_m, r_nmac_m)  # (INTRUDER_DIM, N, N-1)
     return _ownship_features(cas, desired), np.ascontiguousarray(np.moveaxis(cols, 0, -1))
 
 
@@ -236,7 +246,7 @@ def observe_within(
     (horizontally; ties to the lower index) are kept. pairs: `metrics.pairwise(pos_m, vel_mps, ...)` of
     the same arrays, to reuse its distances, or None.
 
-    Returns IntruderBatch(ownship (N, 2) float32, intruders (N, K, 7) float32, mask (N, K) bool,
+    Returns IntruderBatch(ownship (N, OWNSHIP_DIM) float32, intruders (N, K, INTRUDER_DIM) float32, mask (N, K) bool,
     index (N, K) int64) with K the largest intruder count over the ownships (0 when none). Each row holds
     its real intruders first, in ascending index order, then padding (zeros, mask False, index -1).
     Values equal `observe`'s for the same pair, cast to float32.
@@ -261,7 +271,7 @@ def observe_within(
     np.multiply(dy_m, dy_m, out=dy_m)
     d2_m2 += dy_m
     candidates, pair_flat, rows, cols = _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, None)
-    values = _features_of_pairs(pos, vel, heading, rows, cols, r_pz_m, r_nmac_m, np.float32)  # (7, M)
+    values = _features_of_pairs(pos, vel, heading, rows, cols, r_pz_m, r_nmac_m, np.float32)  # (INTRUDER_DIM, M)
     return _padded(_ownship_features(cas, desired, np.float32), values, candidates, pair_flat, rows, cols, n)
 
 
@@ -277,7 +287,7 @@ def observe_pairs(
     max_intruders: int | None = None,
 ) -> IntruderBatch:
     """`observe_within` for a caller that holds the snapshot's geometry (`metrics.pairwise`, with
-    velocities), the headings (N,) as float64 compass deg and the ownship columns (N, 2) float32 (the
+    velocities), the headings (N,) as float64 compass deg and the ownship columns (N, OWNSHIP_DIM) float32 (the
     controller, which computes cas - desired once for reward, metrics and features). The same values,
     without re-checking the inputs."""
     n = pairs.n
@@ -286,7 +296,7 @@ def observe_pairs(
     # The pairs' own entries: the same subtractions and square root, so the same bits.
     rel = pairs.rel.reshape(pairs.rel.shape[0], -1).take(pair_flat, axis=1)
     cos_sin = _cos_sin_heading(heading_deg).take(rows, axis=1)
-    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), cos_sin, r_pz_m, r_nmac_m, np.float32)  # (7, M)
+    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), cos_sin, r_pz_m, r_nmac_m, np.float32)
     return _padded(ownship, values, candidates, pair_flat, rows, cols, n)
 
 
@@ -318,21 +328,21 @@ def _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, pairs):
 
 
 def _padded(ownship, values, candidates, pair_flat, rows, cols, n) -> IntruderBatch:
-    """The pairs' columns values (7, M) as each row's intruders, padded to the largest count."""
+    """The pairs' columns values (INTRUDER_DIM, M) as each row's intruders, padded to the largest count."""
     if n and pair_flat.size == n * (n - 1):  # every other aircraft in range: no padding
         k = n - 1
         intruders = np.ascontiguousarray(values.T)
-        return IntruderBatch(ownship, intruders.reshape(n, k, N_INTRUDER_FEATURES), np.ones((n, k), dtype=bool),
+        return IntruderBatch(ownship, intruders.reshape(n, k, INTRUDER_DIM), np.ones((n, k), dtype=bool),
                              cols.reshape(n, k).copy())
     counts = candidates.sum(axis=1)
     k = int(counts.max()) if n else 0
     slots = np.arange(rows.size) - np.repeat(np.cumsum(counts) - counts, counts)
     flat = rows * k + slots  # scattering through flat indices beats 2-D fancy indexing
-    intruders = np.zeros((n * k, N_INTRUDER_FEATURES), dtype=np.float32)
+    intruders = np.zeros((n * k, INTRUDER_DIM), dtype=np.float32)
     intruders[flat] = values.T
     mask = np.zeros(n * k, dtype=bool)
     mask[flat] = True
     index = np.full(n * k, -1, dtype=np.int64)
     index[flat] = cols
-    return IntruderBatch(ownship, intruders.reshape(n, k, N_INTRUDER_FEATURES), mask.reshape(n, k),
+    return IntruderBatch(ownship, intruders.reshape(n, k, INTRUDER_DIM), mask.reshape(n, k),
                          index.reshape(n, k))

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from marl_sa.features import N_INTRUDER_FEATURES, N_OWNSHIP_FEATURES
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 
 POLICY_FORMAT = "marl-sa-policy"
 STATE_FORMAT = "marl-sa-training-state"
@@ -286,8 +286,8 @@ def expected_shapes(config: Mapping[str, Any]) -> dict[str, tuple[int, ...]] | N
         layers, ffn = config["layers"], config["ffn"]
         if layers > TABLE_LAYERS_MAX:
             return None
-        shapes = {"base_token": (d,), **linear("cls_proj", d + N_OWNSHIP_FEATURES, d), **norm("cls_norm", d),
-                  **linear("intruder_proj", N_INTRUDER_FEATURES, d), **norm("intruder_norm", d)}
+        shapes = {"base_token": (d,), **linear("cls_proj", d + OWNSHIP_DIM, d), **norm("cls_norm", d),
+                  **linear("intruder_proj", INTRUDER_DIM, d), **norm("intruder_norm", d)}
         for i in range(layers):
             shapes |= {**linear(f"encoder.{i}.attn_in", d, 3 * d), **linear(f"encoder.{i}.attn_out", d, d),
                        **norm(f"encoder.{i}.norm1", d), **linear(f"encoder.{i}.ff_in", d, ffn),
@@ -295,8 +295,8 @@ def expected_shapes(config: Mapping[str, Any]) -> dict[str, tuple[int, ...]] | N
         width = d
     else:
         width = config["attn_hidden"]
-        shapes = {**linear("ownship_enc.0", N_OWNSHIP_FEATURES, d), **linear("ownship_enc.2", d, d),
-                  **linear("intruder_enc.0", N_INTRUDER_FEATURES, d), **linear("intruder_enc.2", d, d),
+        shapes = {**linear("ownship_enc.0", OWNSHIP_DIM, d), **linear("ownship_enc.2", d, d),
+                  **linear("intruder_enc.0", INTRUDER_DIM, d), **linear("intruder_enc.2", d, d),
                   **linear("attn_query", d, d, bias=False), **linear("attn_key", d, d),
                   **linear("attn_score", d, 1, bias=False), **linear("trunk.0", 2 * d, width),
                   **linear("trunk.2", width, width)}

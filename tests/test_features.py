@@ -5,17 +5,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from marl_sa.features import (
-    COL_COS_BEARING,
-    COL_D_NMAC_M,
-    COL_D_PZ_M,
-    COL_LOS,
-    COL_SIN_BEARING,
-    COL_V_RADIAL_MPS,
-    COL_V_TANGENTIAL_MPS,
-    observe,
-    observe_within,
-)
+from marl_sa.features import observe, observe_within
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder
 from marl_sa.units import R_NMAC_M, R_PZ_M
 
 
@@ -54,7 +45,7 @@ def test_abeam_left_and_right():
     # Relative velocity (0, -40); radial (-1, 0) has tangential (0, -1); radial (1, 0) has (0, 1).
     np.testing.assert_allclose(left, _row(5000.0, 1.0, 0.0, 0.0, 40.0), atol=1e-12)
     np.testing.assert_allclose(right, _row(5000.0, -1.0, 0.0, 0.0, -40.0), atol=1e-12)
-    assert left[COL_LOS] == 1.0 and right[COL_LOS] == 1.0
+    assert left[Intruder.LOS] == 1.0 and right[Intruder.LOS] == 1.0
 
 
 def test_bearing_follows_heading_east():
@@ -66,23 +57,23 @@ def test_bearing_follows_heading_east():
         ((-3000.0, 0.0), 0.0, -1.0),
     ]:
         row = _pair((0.0, 0.0), 90.0, (0.0, 0.0), int_pos)
-        assert row[COL_SIN_BEARING] == pytest.approx(sin_b, abs=1e-12)
-        assert row[COL_COS_BEARING] == pytest.approx(cos_b, abs=1e-12)
+        assert row[Intruder.SIN_BEARING] == pytest.approx(sin_b, abs=1e-12)
+        assert row[Intruder.COS_BEARING] == pytest.approx(cos_b, abs=1e-12)
 
 
 def test_bearing_at_45_degrees():
     # Heading 045 and an intruder due north: 45 deg to the left.
     row = _pair((100.0, 200.0), 45.0, (0.0, 0.0), (100.0, 1200.0))
-    assert row[COL_SIN_BEARING] == pytest.approx(np.sqrt(0.5), abs=1e-12)
-    assert row[COL_COS_BEARING] == pytest.approx(np.sqrt(0.5), abs=1e-12)
-    assert row[COL_D_NMAC_M] == pytest.approx(1000.0 - R_NMAC_M, abs=1e-9)
+    assert row[Intruder.SIN_BEARING] == pytest.approx(np.sqrt(0.5), abs=1e-12)
+    assert row[Intruder.COS_BEARING] == pytest.approx(np.sqrt(0.5), abs=1e-12)
+    assert row[Intruder.D_NMAC_M] == pytest.approx(1000.0 - R_NMAC_M, abs=1e-9)
 
 
 def test_behind_diverging():
     # Intruder 12 km behind, flying south at 30 m/s while the ownship flies north at 50 m/s.
     row = _pair((0.0, 0.0), 0.0, (0.0, 50.0), (0.0, -12000.0), (0.0, -30.0), 180.0)
     np.testing.assert_allclose(row, _row(12000.0, 0.0, -1.0, 80.0, 0.0), atol=1e-12)
-    assert row[COL_LOS] == 0.0
+    assert row[Intruder.LOS] == 0.0
 
 
 def test_head_on_closing_both_sides():
@@ -99,19 +90,19 @@ def test_head_on_closing_both_sides():
 def test_tangential_is_radial_turned_counter_clockwise():
     # Intruder due east flying north: relative velocity along (-radial_y, radial_x) = north, positive.
     row = _pair((0.0, 0.0), 0.0, (0.0, 0.0), (10000.0, 0.0), (0.0, 50.0))
-    assert row[COL_V_RADIAL_MPS] == pytest.approx(0.0, abs=1e-12)
-    assert row[COL_V_TANGENTIAL_MPS] == pytest.approx(50.0)
+    assert row[Intruder.V_RADIAL_MPS] == pytest.approx(0.0, abs=1e-12)
+    assert row[Intruder.V_TANGENTIAL_MPS] == pytest.approx(50.0)
     # Diverging at an angle: relative velocity (30, 40) against radial (0.6, 0.8) is purely radial.
     row = _pair((0.0, 0.0), 0.0, (0.0, 0.0), (6000.0, 8000.0), (30.0, 40.0))
-    assert row[COL_V_RADIAL_MPS] == pytest.approx(50.0)
-    assert row[COL_V_TANGENTIAL_MPS] == pytest.approx(0.0, abs=1e-12)
+    assert row[Intruder.V_RADIAL_MPS] == pytest.approx(50.0)
+    assert row[Intruder.V_TANGENTIAL_MPS] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_los_flag_boundary_is_inclusive():
     on_boundary = _pair((0.0, 0.0), 0.0, (0.0, 0.0), (R_PZ_M, 0.0))
     just_out = _pair((0.0, 0.0), 0.0, (0.0, 0.0), (R_PZ_M + 0.01, 0.0))
-    assert on_boundary[COL_LOS] == 1.0 and on_boundary[COL_D_PZ_M] == 0.0
-    assert just_out[COL_LOS] == 0.0
+    assert on_boundary[Intruder.LOS] == 1.0 and on_boundary[Intruder.D_PZ_M] == 0.0
+    assert just_out[Intruder.LOS] == 0.0
 
 
 def test_coincident_aircraft_take_the_ownship_heading_as_radial():
@@ -133,20 +124,20 @@ def test_hovering_aircraft_have_zero_relative_velocity():
     pos = np.array([[0.0, 0.0], [3000.0, 4000.0]])
     _, intruders = observe(pos, np.zeros((2, 2)), [10.0, 250.0], [0.0, 0.0], [20.0, 20.0])
     assert np.all(np.isfinite(intruders))
-    np.testing.assert_array_equal(intruders[:, 0, COL_V_RADIAL_MPS], [0.0, 0.0])
-    np.testing.assert_array_equal(intruders[:, 0, COL_V_TANGENTIAL_MPS], [0.0, 0.0])
-    np.testing.assert_allclose(intruders[:, 0, COL_D_NMAC_M], 5000.0 - R_NMAC_M)
+    np.testing.assert_array_equal(intruders[:, 0, Intruder.V_RADIAL_MPS], [0.0, 0.0])
+    np.testing.assert_array_equal(intruders[:, 0, Intruder.V_TANGENTIAL_MPS], [0.0, 0.0])
+    np.testing.assert_allclose(intruders[:, 0, Intruder.D_NMAC_M], 5000.0 - R_NMAC_M)
 
 
 def test_no_aircraft_and_one_aircraft():
     own, intruders = observe(np.zeros((0, 2)), np.zeros((0, 2)), [], [], [])
-    assert own.shape == (0, 2) and intruders.shape == (0, 0, 7)
+    assert own.shape == (0, OWNSHIP_DIM) and intruders.shape == (0, 0, INTRUDER_DIM)
     own, intruders = observe([[1.0, 2.0]], [[3.0, 4.0]], [90.0], [20.0], [25.0])
     np.testing.assert_array_equal(own, [[20.0, -5.0]])
-    assert intruders.shape == (1, 0, 7)
+    assert intruders.shape == (1, 0, INTRUDER_DIM)
     for n in (0, 1):
         batch = observe_within(np.zeros((n, 2)), np.zeros((n, 2)), [0.0] * n, [0.0] * n, [0.0] * n, 1e5)
-        assert batch.ownship.shape == (n, 2) and batch.intruders.shape == (n, 0, 7)
+        assert batch.ownship.shape == (n, OWNSHIP_DIM) and batch.intruders.shape == (n, 0, INTRUDER_DIM)
         assert batch.mask.shape == (n, 0) and batch.index.shape == (n, 0)
 
 
@@ -158,8 +149,8 @@ def test_intruders_in_ascending_index_order():
     for i in range(n):
         others = [j for j in range(n) if j != i]
         d_m = np.abs(np.array(others) - i) * 1000.0
-        np.testing.assert_allclose(intruders[i, :, COL_D_NMAC_M], d_m - R_NMAC_M)
-        np.testing.assert_allclose(intruders[i, :, COL_COS_BEARING], np.sign(np.array(others) - i))
+        np.testing.assert_allclose(intruders[i, :, Intruder.D_NMAC_M], d_m - R_NMAC_M)
+        np.testing.assert_allclose(intruders[i, :, Intruder.COS_BEARING], np.sign(np.array(others) - i))
 
 
 def test_rejects_bad_shapes():
@@ -185,8 +176,8 @@ def test_observe_within_range_mask_and_index():
     np.testing.assert_array_equal(batch.index, [[1, -1], [0, 2], [1, 3], [2, 4], [3, -1]])
     np.testing.assert_array_equal(batch.mask, batch.index >= 0)
     assert batch.intruders.dtype == np.float32 and batch.ownship.dtype == np.float32
-    np.testing.assert_array_equal(batch.intruders[0, 1], np.zeros(7, dtype=np.float32))
-    assert batch.intruders[1, 0, COL_COS_BEARING] == -1.0 and batch.intruders[1, 1, COL_COS_BEARING] == 1.0
+    np.testing.assert_array_equal(batch.intruders[0, 1], np.zeros(INTRUDER_DIM, dtype=np.float32))
+    assert batch.intruders[1, 0, Intruder.COS_BEARING] == -1.0 and batch.intruders[1, 1, Intruder.COS_BEARING] == 1.0
 
 
 def test_observe_within_keeps_the_nearest_in_index_order():
@@ -198,7 +189,7 @@ def test_observe_within_keeps_the_nearest_in_index_order():
     np.testing.assert_array_equal(batch.index[0], [1, 2, 3])
     np.testing.assert_array_equal(batch.index[5], [2, 3, 4])
     none = observe_within(*_line_scene(6), max_range_m=1e6, max_intruders=0)
-    assert none.intruders.shape == (6, 0, 7)
+    assert none.intruders.shape == (6, 0, INTRUDER_DIM)
 
 
 def test_observe_within_vertical_filter():
@@ -245,11 +236,11 @@ def _pair_distances(pos):
 def test_finite_for_arbitrary_traffic(scene):
     own, intruders = observe(*scene)
     n = scene[0].shape[0]
-    assert own.shape == (n, 2) and intruders.shape == (n, max(n - 1, 0), 7)
+    assert own.shape == (n, OWNSHIP_DIM) and intruders.shape == (n, max(n - 1, 0), INTRUDER_DIM)
     assert np.all(np.isfinite(own)) and np.all(np.isfinite(intruders))
     # The bearing is a unit vector, also for coincident aircraft.
     np.testing.assert_allclose(
-        intruders[..., COL_SIN_BEARING] ** 2 + intruders[..., COL_COS_BEARING] ** 2, 1.0, atol=1e-9
+        intruders[..., Intruder.SIN_BEARING] ** 2 + intruders[..., Intruder.COS_BEARING] ** 2, 1.0, atol=1e-9
     )
     batch = observe_within(*scene, max_range_m=5e4, max_intruders=3)
     assert all(np.all(np.isfinite(a)) for a in batch)
@@ -283,15 +274,15 @@ def test_invariant_to_rotating_and_translating_the_scene(scene, angle_rad, tx_m,
 @given(scenes())
 def test_los_flag_agrees_with_distance(scene):
     _, intruders = observe(*scene)
-    los = intruders[..., COL_LOS]
+    los = intruders[..., Intruder.LOS]
     assert set(np.unique(los)) <= {0.0, 1.0}
-    np.testing.assert_array_equal(los == 1.0, intruders[..., COL_D_PZ_M] <= 0.0)
+    np.testing.assert_array_equal(los == 1.0, intruders[..., Intruder.D_PZ_M] <= 0.0)
     n = scene[0].shape[0]
     if n > 1:
         d_m = _pair_distances(scene[0])[~np.eye(n, dtype=bool)].reshape(n, n - 1)
         clear = np.abs(d_m - R_PZ_M) > 1e-6
         np.testing.assert_array_equal((los == 1.0)[clear], (d_m <= R_PZ_M)[clear])
-        np.testing.assert_allclose(intruders[..., COL_D_NMAC_M], d_m - R_NMAC_M, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(intruders[..., Intruder.D_NMAC_M], d_m - R_NMAC_M, rtol=1e-12, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
