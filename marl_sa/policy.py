@@ -11,14 +11,16 @@ Two architectures behind one interface (`ActorCritic`):
   encoders, one ownship-query additive attention over the intruder encodings giving a context vector,
   `[ownship encoding, context]` through dense layers to the same two heads.
 
-Inputs, for a batch of B agents padded to K intruders (K may be 0):
-    ownship    [B, 2]     float32  [cas_mps, (cas - desired)_mps]; the paper's network sees |cas - desired|
-                                   (the default), `signed_speed_deviation` keeps the sign
-    intruders  [B, K, 7]  float32  [d - r_nmac (m), d - r_pz (m), sin, cos, los, v_radial, v_tangential (m/s)]
-    mask       [B, K]     bool     True = a real intruder, False = padding (its features are ignored)
+Inputs, for a batch of B agents padded to K intruders (K may be 0), in `marl_sa.obs_spec`'s columns:
+    ownship    [B, OWNSHIP_DIM]      float32  [cas_mps, (cas - desired)_mps]; the paper's network sees
+                                              |cas - desired| (the default), `signed_speed_deviation` keeps the sign
+    intruders  [B, K, INTRUDER_DIM]  float32  [d - r_nmac (m), d - r_pz (m), sin, cos, los, v_radial,
+                                              v_tangential (m/s)]
+    mask       [B, K]                bool     True = a real intruder, False = padding (its features are ignored)
 
-Feature scaling is the networks' first step, so every caller hands over SI features: distances are
-divided by `dist_scale_m`, speeds by `speed_scale_mps`, sin / cos / los pass as they are.
+Feature scaling is the networks' first step, so every caller hands over SI features: each column is divided
+by the scale the spec names for it, distances by `dist_scale_m`, speeds by `speed_scale_mps`, sin / cos / los
+pass as they are.
 """
 
 from __future__ import annotations
@@ -32,10 +34,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.units import R_PZ_M, kt_to_mps
+from marl_sa.obs_spec import (
+    DIST_SCALE_M,
+    INTRUDER_DIM,
+    INTRUDER_SCALES,
+    OWNSHIP_DIM,
+    OWNSHIP_SCALES,
+    SPEED_SCALE_MPS,
+    Ownship,
+    inverse_scales,
+)
 
-OWNSHIP_DIM = 2
-INTRUDER_DIM = 7
 KINDS = ("transformer", "attention")
 DEVICES = ("cpu", "cuda", "auto")  # where a network runs (resolve_device)
 
@@ -50,8 +59,8 @@ class PolicyConfig:
     ffn: int = 512  # encoder feed-forward width; unused by "attention"
     heads: int = 16  # attention heads; unused by "attention" (one additive head)
     n_actions: int = 3  # 0 = -5 kt, 1 = hold, 2 = +5 kt
-    dist_scale_m: float = R_PZ_M  # distance features are divided by this (5 NM)
-    speed_scale_mps: float = kt_to_mps(140.0)  # speed features are divided by this (140 kt)
+    dist_scale_m: float = DIST_SCALE_M  # distance features are divided by this (5 NM)
+    speed_scale_mps: float = SPEED_SCALE_MPS  # speed features are divided by this (140 kt)
     attn_hidden: int = 256  # "attention" only: width of the dense layers after the context vector
     # False is the paper's ownship feature |cas - desired|. True keeps the sign, which the paper's feature
     # hides: at 95 kt and 15 kt off, a desired 80 kt and a desired 110 kt look the same, so the policy cannot
@@ -110,22 +119,18 @@ class ActorCritic(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        inv_dist, inv_speed = 1.0 / cfg.dist_scale_m, 1.0 / cfg.speed_scale_mps
         # Buffers, not parameters and not saved: they follow from the config stored with the weights.
-        self.register_buffer(
-            "ownship_scale", torch.tensor([inv_speed, inv_speed], dtype=torch.float32), persistent=False
-        )
-        self.register_buffer(
-            "intruder_scale",
-            torch.tensor([inv_dist, inv_dist, 1.0, 1.0, 1.0, inv_speed, inv_speed], dtype=torch.float32),
-            persistent=False,
-        )
+        for name, scales in (("ownship_scale", OWNSHIP_SCALES), ("intruder_scale", INTRUDER_SCALES)):
+            factors = inverse_scales(scales, cfg.dist_scale_m, cfg.speed_scale_mps)
+            self.register_buffer(name, torch.tensor(factors, dtype=torch.float32), persistent=False)
 
     def scale_ownship(self, ownship: torch.Tensor) -> torch.Tensor:
-        """[cas, cas - desired] scaled, the deviation as the config says (the paper's: its absolute value)."""
+        """The ownship columns scaled, the speed deviation as the config says (the paper's: its absolute value)."""
         if self.cfg.signed_speed_deviation:
             return ownship * self.ownship_scale
-        return torch.cat([ownship[:, :1], ownship[:, 1:].abs()], dim=1) * self.ownship_scale
+        folded = ownship.clone()
+        folded[:, Ownship.SPEED_DEVIATION_MPS] = ownship[:, Ownship.SPEED_DEVIATION_MPS].abs()
+        return folded * self.ownship_scale
 
     def scale_inputs(
         self, ownship: torch.Tensor, intruders: torch.Tensor, mask: torch.Tensor
@@ -303,7 +308,7 @@ class TransformerPolicy(ActorCritic):
         device = mask.device
         real = mask.reshape(-1).nonzero().squeeze(1)  # [N] flat [B, K] index of each real intruder
         # Only real intruders are read: whatever the padding holds (even NaN) cannot reach the output.
-        intr = intruders.reshape(-1, INTRUDER_DIM).index_select(0, real) * self.intruder_scale  # [N, 7]
+        intr = intruders.reshape(-1, INTRUDER_DIM).index_select(0, real) * self.intruder_scale  # [N, INTRUDER_DIM]
         own = self.scale_ownship(ownship)
         base = self.base_token.expand(batch, -1)  # [B, d]
         cls = self.cls_norm(F.gelu(self.cls_proj(torch.cat([base, own], dim=-1))))  # [B, d]

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
 from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy, policy_actions
 
 SMALL = {"d_model": 32, "ffn": 64, "heads": 4, "attn_hidden": 48}
@@ -20,19 +21,19 @@ def features(n_intruders, k_max, seed=0):
     b = len(n_intruders)
     d = torch.rand(b, k_max, generator=g) * 100_000.0
     theta = torch.rand(b, k_max, generator=g) * 2 * math.pi
-    intruders = torch.stack(
-        [
-            d - 152.4,
-            d - 9260.0,
-            torch.sin(theta),
-            torch.cos(theta),
-            (d <= 9260.0).float(),
-            torch.randn(b, k_max, generator=g) * 40.0,
-            torch.randn(b, k_max, generator=g) * 40.0,
-        ],
-        dim=-1,
-    )
-    ownship = torch.stack([torch.rand(b, generator=g) * 72.0, torch.rand(b, generator=g) * 20.0], dim=-1)
+    columns = {
+        Intruder.D_NMAC_M: d - 152.4,
+        Intruder.D_PZ_M: d - 9260.0,
+        Intruder.SIN_BEARING: torch.sin(theta),
+        Intruder.COS_BEARING: torch.cos(theta),
+        Intruder.LOS: (d <= 9260.0).float(),
+        Intruder.V_RADIAL_MPS: torch.randn(b, k_max, generator=g) * 40.0,
+        Intruder.V_TANGENTIAL_MPS: torch.randn(b, k_max, generator=g) * 40.0,
+    }
+    intruders = torch.stack([columns[c] for c in Intruder], dim=-1)
+    own = {Ownship.CAS_MPS: torch.rand(b, generator=g) * 72.0,
+           Ownship.SPEED_DEVIATION_MPS: torch.rand(b, generator=g) * 20.0}
+    ownship = torch.stack([own[c] for c in Ownship], dim=-1)
     mask = torch.arange(k_max)[None, :] < torch.as_tensor(n_intruders)[:, None]
     intruders[~mask] = float("nan")  # padding content must never matter
     return ownship, intruders, mask
@@ -94,7 +95,7 @@ def test_permutation_invariance(kind):
     logits, value = model(ownship, intruders, mask)
     g = torch.Generator().manual_seed(3)
     perm = torch.stack([torch.randperm(19, generator=g) for _ in range(4)])  # a different one per row
-    intr_p = torch.gather(intruders, 1, perm[..., None].expand(-1, -1, 7))
+    intr_p = torch.gather(intruders, 1, perm[..., None].expand(-1, -1, INTRUDER_DIM))
     mask_p = torch.gather(mask, 1, perm)
     logits_p, value_p = model(ownship, intr_p, mask_p)
     torch.testing.assert_close(logits_p, logits, atol=1e-5, rtol=1e-5)
@@ -170,7 +171,10 @@ def test_feature_scaling_is_the_input_layer():
     cfg = model.cfg
     unit = make_policy(PolicyConfig(**{**cfg.to_dict(), "dist_scale_m": 1.0, "speed_scale_mps": 1.0}))
     unit.load_state_dict(model.state_dict())
-    scale = torch.tensor([cfg.dist_scale_m] * 2 + [1.0] * 3 + [cfg.speed_scale_mps] * 2)
+    dist, speed = cfg.dist_scale_m, cfg.speed_scale_mps
+    by_column = {Intruder.D_NMAC_M: dist, Intruder.D_PZ_M: dist, Intruder.SIN_BEARING: 1.0, Intruder.COS_BEARING: 1.0,
+                 Intruder.LOS: 1.0, Intruder.V_RADIAL_MPS: speed, Intruder.V_TANGENTIAL_MPS: speed}
+    scale = torch.tensor([by_column[c] for c in Intruder])
     logits, _ = model(ownship, intruders, mask)
     logits_unit, _ = unit(ownship / cfg.speed_scale_mps, intruders / scale, mask)
     torch.testing.assert_close(logits, logits_unit)
@@ -203,9 +207,9 @@ def test_policy_actions_numpy(kind):
     assert acts.dtype == np.int64 and acts.shape == (3,)
     logits, _ = model(ownship, intruders, mask)
     assert np.array_equal(acts, logits.argmax(-1).numpy())
-    empty = policy_actions(model, np.zeros((0, 2)), np.zeros((0, 0, 7)), np.zeros((0, 0), bool))
+    empty = policy_actions(model, np.zeros((0, OWNSHIP_DIM)), np.zeros((0, 0, INTRUDER_DIM)), np.zeros((0, 0), bool))
     assert empty.shape == (0,)
-    lone = policy_actions(model, ownship[:1].numpy(), np.zeros((1, 0, 7)), np.zeros((1, 0), bool))
+    lone = policy_actions(model, ownship[:1].numpy(), np.zeros((1, 0, INTRUDER_DIM)), np.zeros((1, 0), bool))
     assert lone.shape == (1,)
 
 
@@ -213,7 +217,7 @@ def test_policy_actions_numpy(kind):
 def test_speed_deviation_sign_is_seen_only_when_configured(kind):
     ownship, intruders, mask = features([2, 0, 1], 2, seed=5)
     flipped = ownship.clone()
-    flipped[:, 1] = -flipped[:, 1]  # the same |cas - desired|, the other side of the desired speed
+    flipped[:, Ownship.SPEED_DEVIATION_MPS] *= -1  # the same |cas - desired|, the other side of the desired speed
     torch.manual_seed(0)
     paper = make_policy(PolicyConfig(kind=kind, **SMALL))
     logits, value = paper(ownship, intruders, mask)
