@@ -13,6 +13,7 @@ import functools
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -212,7 +213,10 @@ def test_a_crashing_or_hanging_episode_is_a_failed_row_and_the_rest_go_on(local_
     assert code == E.EXIT_FAILED
     rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
     assert rows["a_crash"]["status"].startswith("failed: the worker process died (actor 0 (pid ")
-    assert rows["a_crash"]["status"].endswith("(simulated 5 of 60 s when last heard of)")
+    # Progress goes to the driver without waiting for it: the reports of the last seconds may die with the actor.
+    reached = re.search(r"\(simulated (\d+) of 60 s when last heard of\)$|\(before its first progress report\)$",
+                        rows["a_crash"]["status"])
+    assert reached and int(reached[1] or 0) <= 5, rows["a_crash"]["status"]
     assert rows["b_hang"]["status"].startswith("failed: hung: its simulated time did not advance for 2")
     assert rows["b_hang"]["status"].endswith("(simulated 5 of 60 s when last heard of)")
     assert rows["headon"]["status"] == "ok"
