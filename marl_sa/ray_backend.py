@@ -9,19 +9,20 @@ is already running in this process (a caller's ``ray.init``), it is used as it i
 Evaluation (`run_batch`, `run_fast`): the drop-ins for ``evaluate.run_batch`` and ``evaluate._run_fast``,
 same arguments, same rows, written to episodes.csv as each episode ends; resuming is evaluate()'s, which skips
 the rows already there. On BlueSky each episode is one Ray task, a call of `EpisodeActor.run`: the actor is
-the pool's worker, one BlueSky kept across episodes (a start costs seconds, a training-sector episode about
-as much), a file that sets up BlueSky's own resolution given a fresh one, its episode replayed by
-``evaluate.run_episode``. A task whose actor dies, or whose simulated time stands still for evaluate's wall
-guard, becomes a failed row saying so, and a new actor takes the next episode. On the fast backend a task
-flies a chunk of episodes (``evaluate_fast.fly``); one that dies or overruns ``task_timeout_s`` makes failed
-rows of its chunk. The BlueSky cross-check of a sample runs on Ray too.
+the pool's worker, one BlueSky kept across episodes as the pool keeps it (a plain task would start a BlueSky
+per episode, or depend on Ray reusing its worker processes), a file that sets up BlueSky's own resolution
+given a fresh one, its episode replayed by ``evaluate.run_episode``. A task whose actor dies, or whose
+simulated time stands still for evaluate's wall guard, becomes a failed row saying so, and a new actor takes
+the next episode. On the fast backend a task flies a chunk of episodes (``evaluate_fast.fly``); one that dies
+or overruns ``task_timeout_s`` makes failed rows of its chunk. The BlueSky cross-check of a sample runs on
+Ray too.
 
 Training (`RayVectorEnv`): ``marl_sa.vector.VectorEnv``'s interface and batches, its environments in Ray
 actors (one BlueSky each, or a shard of N fast-backend environments) and the learner in this process. Each
 actor asks for one CPU, or an equal share of the cluster's CPUs where it has fewer than actors. A dead actor
-is a ``WorkerError`` (within a second or two: Ray reports the death of its process), as a dead worker of
-VectorEnv is: the trainer stops at its last committed update, which ``--resume`` continues; the actor is not
-restarted, since its episode's state went with it.
+is a ``WorkerError`` as soon as Ray reports its process dead, as a dead worker of VectorEnv is: the trainer
+stops at its last committed update, which ``--resume`` continues. The actor is not restarted and its rollout
+not redone: its episode's simulation state went with it, and a redone rollout would not be the same batch.
 
 Paths travel as they are: a cluster needs the checkpoints, scenario files, ``--out`` and the BlueSky workdir
 at the same place on every node (a shared file system), and marl-sa installed on each.
