@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from marl_sa import features, metrics
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.reward import RewardConfig, reward_of
 from marl_sa.sim import Snapshot
 from marl_sa.units import KT_TO_MPS, NM_TO_M
@@ -66,8 +67,8 @@ class Tick:
 
     time_s: float
     callsigns: tuple[str, ...]
-    ownship: np.ndarray  # (N, 2)
-    intruders: np.ndarray  # (N, K, 7) float32
+    ownship: np.ndarray  # (N, OWNSHIP_DIM)
+    intruders: np.ndarray  # (N, K, INTRUDER_DIM) float32
     mask: np.ndarray  # (N, K) bool, True = real intruder
     cas_mps: np.ndarray  # (N,)
     desired_cas_mps: np.ndarray  # (N,); may be a read-only view of the controller's record: copy to change it
@@ -256,7 +257,8 @@ class Controller:
             )
         else:  # metrics only (no advisories): skip the pairwise features
             m = len(callsigns)
-            own, intr, mask = np.zeros((m, 2)), np.zeros((m, 0, 7), np.float32), np.zeros((m, 0), bool)
+            own, intr = np.zeros((m, OWNSHIP_DIM)), np.zeros((m, 0, INTRUDER_DIM), np.float32)
+            mask = np.zeros((m, 0), bool)
         return Tick(
             time_s=snap.time_s,
             callsigns=callsigns,

@@ -33,11 +33,10 @@ from pettingzoo import ParallelEnv
 
 from marl_sa import airspace, sim
 from marl_sa.controller import Controller, ControllerConfig, Tick
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.units import KT_TO_MPS, NM_TO_M
 
 N_ACTIONS = 3
-INTRUDER_DIM = 7
-OWNSHIP_DIM = 2
 # A new aircraft is not put within this distance of one already there (an aircraft hovering at the entry):
 # the plans' own spacing keeps nominal traffic at least this far apart, so only stopped traffic delays a spawn.
 SPAWN_CLEARANCE_M = airspace.C_SPAWN_CLEARANCE_M

@@ -88,8 +88,9 @@ import numpy as np
 
 from marl_sa import airspace, features, geo, metrics
 from marl_sa.controller import HOLD, Controller
-from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, SPAWN_CLEARANCE_M, EnvConfig, check_plan
+from marl_sa.env import SPAWN_CLEARANCE_M, EnvConfig, check_plan
 from marl_sa.metrics import HOVER_CAS_MPS
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.reward import reward_of
 from marl_sa.sim import Snapshot
 from marl_sa.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS

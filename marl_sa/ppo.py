@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+
 CRITIC_GRADS = ("shared", "separate_clip", "detach")
 LR_SCHEDULES = ("constant", "linear")
 
@@ -244,8 +246,8 @@ def ppo_loss_parts(
 class RolloutBatch(NamedTuple):
     """One update's transitions, flat over agents and time (T of them), as torch tensors."""
 
-    ownship: torch.Tensor  # [T, 2] float32
-    intruders: torch.Tensor  # [T, K_max, 7] float32, padded
+    ownship: torch.Tensor  # [T, OWNSHIP_DIM] float32
+    intruders: torch.Tensor  # [T, K_max, INTRUDER_DIM] float32, padded
     mask: torch.Tensor  # [T, K_max] bool, True = real intruder
     n_intruders: torch.Tensor  # [T] long, mask.sum(1)
     actions: torch.Tensor  # [T] long
@@ -258,8 +260,8 @@ class RolloutBatch(NamedTuple):
 def _check_batch(batch: RolloutBatch) -> None:
     t = batch.ownship.shape[0]
     expect = {
-        "ownship": (t, 2),
-        "intruders": (t, batch.mask.shape[1] if batch.mask.ndim == 2 else -1, 7),
+        "ownship": (t, OWNSHIP_DIM),
+        "intruders": (t, batch.mask.shape[1] if batch.mask.ndim == 2 else -1, INTRUDER_DIM),
         "mask": (t, batch.intruders.shape[1] if batch.intruders.ndim == 3 else -1),
         "n_intruders": (t,),
         "actions": (t,),

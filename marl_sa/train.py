@@ -35,15 +35,17 @@ import torch
 
 from marl_sa import airspace, checkpoint
 from marl_sa.controller import ControllerConfig
-from marl_sa.env import INTRUDER_DIM, EnvConfig
+from marl_sa.env import EnvConfig
 from marl_sa.metrics import HOVER_CAS_MPS, adherent
+from marl_sa.obs_spec import INTRUDER_DIM, Intruder, Ownship
 from marl_sa.policy import DEVICES, KINDS, PolicyConfig, act_on_logits, compile_encoder, make_policy, resolve_device
 from marl_sa.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 from marl_sa.reward import DEFAULT_REWARD_CONFIG
 from marl_sa.vector import WorkerError
 
 BACKENDS = ("bluesky", "fast")
-# The reward an aircraft gets in NMAC, and nowhere else: counting it counts NMAC aircraft in the rollout.
+# The reward an aircraft gets in NMAC, and nowhere else while alpha_conflict + alpha_los < nmac_penalty (the floor
+# of the conflict terms): counting it counts NMAC aircraft in the rollout, since a VecStep carries no removal cause.
 NMAC_REWARD = -DEFAULT_REWARD_CONFIG.nmac_penalty
 REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig weights a run may set
 REWARD_FIELDS = (*REWARD_WEIGHTS, "lookahead_s")  # and the look-ahead L
@@ -450,7 +452,7 @@ class Rollout:
         returns[perm] = np.asarray(ret_p)
 
         k_max = max((s["mask"].shape[1] for s in self.steps), default=0)
-        intruders = np.zeros((n_total, k_max, 7), np.float32)
+        intruders = np.zeros((n_total, k_max, INTRUDER_DIM), np.float32)
         mask = np.zeros((n_total, k_max), bool)
         for t, s in enumerate(self.steps):
             n, k = s["mask"].shape
@@ -469,15 +471,15 @@ class Rollout:
             returns=torch.from_numpy(returns.astype(np.float32)),
         )
         # The rollout's safety and speed figures, from what the agents observed and received.
-        los_rows = sum(float(s["intruders"][..., 4][s["mask"]].sum()) for s in self.steps)
+        los_rows = sum(float(s["intruders"][..., Intruder.LOS][s["mask"]].sum()) for s in self.steps)
         stats = dict(
             transitions=n_total,
             lambda_return=float(returns.mean()) if n_total else math.nan,
             mean_reward=float(cat["rewards"].mean()) if n_total else math.nan,
             nmacs=int((cat["rewards"] <= NMAC_REWARD).sum()) // 2,
             los_s=los_rows / 2.0,  # each pair is seen by both aircraft
-            speed_adherence=float(adherent(ownship[:, 1]).mean()) if n_total else math.nan,
-            hover_share=float((ownship[:, 0] < HOVER_CAS_MPS).mean()) if n_total else math.nan,
+            speed_adherence=float(adherent(ownship[:, Ownship.SPEED_DEVIATION_MPS]).mean()) if n_total else math.nan,
+            hover_share=float((ownship[:, Ownship.CAS_MPS] < HOVER_CAS_MPS).mean()) if n_total else math.nan,
         )
         return batch, stats
 

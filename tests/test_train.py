@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from marl_sa.checkpoint import load_policy, read_training_state
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.ppo import PPOConfig
 from marl_sa.train import Rollout
 
@@ -240,8 +241,8 @@ def _step(keys, terminated, truncated, values, rewards, final=None):
     n = len(keys)
 
     class B:  # the parts of vector.Batch that Rollout.add reads
-        ownship = np.zeros((n, 2), np.float32)
-        intruders = np.zeros((n, 0, 7), np.float32)
+        ownship = np.zeros((n, OWNSHIP_DIM), np.float32)
+        intruders = np.zeros((n, 0, INTRUDER_DIM), np.float32)
         mask = np.zeros((n, 0), bool)
         env_index = np.array([k[0] for k in keys])
         episode = np.array([k[1] for k in keys])
@@ -294,8 +295,8 @@ def test_checkpoint_written_by_trainer_gives_the_plugins_actions(tmp_path):
     save_policy(tmp_path / "p", model, cfg, {})
     advisor = NetworkAdvisor.load(tmp_path / "p")
     rng = np.random.default_rng(0)
-    own = rng.normal(30, 10, (16, 2)).astype(np.float32)
-    intr = rng.normal(0, 5000, (16, 5, 7)).astype(np.float32)
+    own = rng.normal(30, 10, (16, OWNSHIP_DIM)).astype(np.float32)
+    intr = rng.normal(0, 5000, (16, 5, INTRUDER_DIM)).astype(np.float32)
     mask = rng.random((16, 5)) < 0.6
 
     class Tick:
