@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
 from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
 from marl_sa.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_loss, ppo_update
 from marl_sa.units import R_NMAC_M, R_PZ_M
@@ -48,20 +49,19 @@ def synthetic_rollout(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]
     mask = np.arange(K_MAX)[None, :] < counts[:, None]
     d = rng.uniform(0.0, 60 * 1852.0, (n, K_MAX))
     theta = rng.uniform(-np.pi, np.pi, (n, K_MAX))
-    intruders = np.stack(
-        [
-            d - R_NMAC_M,
-            d - R_PZ_M,
-            np.sin(theta),
-            np.cos(theta),
-            (d <= R_PZ_M).astype(float),
-            rng.normal(0, 40, (n, K_MAX)),
-            rng.normal(0, 40, (n, K_MAX)),
-        ],
-        axis=-1,
-    ).astype(np.float32)
+    columns = {
+        Intruder.D_NMAC_M: d - R_NMAC_M,
+        Intruder.D_PZ_M: d - R_PZ_M,
+        Intruder.SIN_BEARING: np.sin(theta),
+        Intruder.COS_BEARING: np.cos(theta),
+        Intruder.LOS: (d <= R_PZ_M).astype(float),
+        Intruder.V_RADIAL_MPS: rng.normal(0, 40, (n, K_MAX)),
+        Intruder.V_TANGENTIAL_MPS: rng.normal(0, 40, (n, K_MAX)),
+    }
+    intruders = np.stack([columns[c] for c in Intruder], axis=-1).astype(np.float32)
     intruders[~mask] = 0.0
-    ownship = np.stack([rng.uniform(0, 72, n), np.abs(rng.normal(0, 10, n))], -1).astype(np.float32)
+    own = {Ownship.CAS_MPS: rng.uniform(0, 72, n), Ownship.SPEED_DEVIATION_MPS: np.abs(rng.normal(0, 10, n))}
+    ownship = np.stack([own[c] for c in Ownship], -1).astype(np.float32)
     return {"ownship": ownship, "intruders": intruders, "mask": mask, "n_intruders": counts}
 
 
@@ -70,7 +70,7 @@ def model_flops(counts: np.ndarray, cfg: PolicyConfig) -> float:
     d, f = cfg.d_model, cfg.ffn
     s = counts.astype(np.float64) + 1.0  # tokens: [CLS] + intruders
     per_layer = 2 * s * d * 3 * d + 2 * 2 * s * s * d + 2 * s * d * d + 2 * 2 * s * d * f
-    embed = 2 * (d + 2) * d + 2 * counts * 7 * d + 2 * d * (cfg.n_actions + 1)
+    embed = 2 * (d + OWNSHIP_DIM) * d + 2 * counts * INTRUDER_DIM * d + 2 * d * (cfg.n_actions + 1)
     return float(3.0 * np.sum(cfg.layers * per_layer + embed))
 
 

@@ -23,6 +23,7 @@ from marl_sa.checkpoint import load_policy
 from marl_sa.env import EnvConfig
 from marl_sa.fastsim import EC35_VMAX_MPS, FastVectorEnv
 from marl_sa.metrics import HOVER_CAS_MPS
+from marl_sa.obs_spec import Intruder, Ownship
 from marl_sa.units import KT_TO_MPS, NM_TO_M
 
 GAMMA = 0.99
@@ -54,18 +55,19 @@ def main(argv=None) -> int:
                        else logits.argmax(-1)).numpy()
         out = env.step(actions)
         live = np.array([k not in finished for k in batch.env_index.tolist()], bool)
-        cas = batch.ownship[:, 0]
-        desired = cas - batch.ownship[:, 1]
+        cas = batch.ownship[:, Ownship.CAS_MPS]
+        desired = cas - batch.ownship[:, Ownship.SPEED_DEVIATION_MPS]
         hover = cas < HOVER_CAS_MPS
-        # The nearest intruder: smallest d - r_pz (column 1); its own hover state from its row in the batch.
-        d_rpz = np.where(batch.mask, batch.intruders[..., 1], np.inf)
+        # The nearest intruder: smallest d - r_pz; its own hover state from its row in the batch.
+        d_rpz = np.where(batch.mask, batch.intruders[..., Intruder.D_PZ_M], np.inf)
         nearest_m = d_rpz.min(axis=1, initial=np.inf) + 5.0 * NM_TO_M if d_rpz.shape[1] else np.full(len(cas), np.inf)
-        los = (np.where(batch.mask, batch.intruders[..., 4], 0.0) > 0).any(axis=1)
+        los = (np.where(batch.mask, batch.intruders[..., Intruder.LOS], 0.0) > 0).any(axis=1)
         # The intruder's speed relative to the ownship, radial and tangential: ~0 when both hover.
-        near_idx = d_rpz.argmin(axis=1) if d_rpz.shape[1] else np.zeros(len(cas), int)
-        rel_speed = (np.hypot(batch.intruders[np.arange(len(cas)), near_idx, 5],
-                              batch.intruders[np.arange(len(cas)), near_idx, 6]) if d_rpz.shape[1]
-                     else np.full(len(cas), np.inf))
+        if d_rpz.shape[1]:
+            nearest = batch.intruders[np.arange(len(cas)), d_rpz.argmin(axis=1)]
+            rel_speed = np.hypot(nearest[:, Intruder.V_RADIAL_MPS], nearest[:, Intruder.V_TANGENTIAL_MPS])
+        else:
+            rel_speed = np.full(len(cas), np.inf)
         sel = live
         rec["hover"].append(hover[sel])
         rec["reward"].append(out.rewards[sel])

@@ -16,6 +16,7 @@ import argparse
 import torch
 
 from marl_sa.checkpoint import CheckpointError, load_policy
+from marl_sa.obs_spec import INTRUDER_DIM, Ownship
 from marl_sa.units import KT_TO_MPS
 
 DESIRED_KT = (60, 90, 110)  # the training range's ends and middle-upper, 110 = cases a and b
@@ -28,9 +29,11 @@ def table(path: str) -> str:
     lines = [f"{path} (update {extra.get('update', extra.get('updates', '?'))}): greedy action and its "
              "probability, no intruders", "desired \\ CAS kt " + " ".join(f"{c:>8d}" for c in CAS_KT)]
     for des in DESIRED_KT:
-        own = torch.stack([cas, cas - des * KT_TO_MPS], dim=1)  # the features' [cas, cas - desired]
+        columns = {Ownship.CAS_MPS: cas, Ownship.SPEED_DEVIATION_MPS: cas - des * KT_TO_MPS}
+        own = torch.stack([columns[c] for c in Ownship], dim=1)
         with torch.no_grad():
-            logits, _ = model(own, torch.zeros(len(CAS_KT), 0, 7), torch.zeros(len(CAS_KT), 0, dtype=torch.bool))
+            logits, _ = model(own, torch.zeros(len(CAS_KT), 0, INTRUDER_DIM),
+                              torch.zeros(len(CAS_KT), 0, dtype=torch.bool))
         p = torch.softmax(logits, dim=-1)
         best = p.argmax(dim=-1)
         cells = [f"{'DHI'[int(a)]} {float(p[i, a]):.2f}" for i, a in enumerate(best)]
