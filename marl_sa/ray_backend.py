@@ -38,6 +38,7 @@ import os
 import signal
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Iterator, Sequence
@@ -73,11 +74,16 @@ def connect(address: str | None = None) -> bool:
     ray = _ray()
     if ray.is_initialized():
         return False
+    previous = signal.getsignal(signal.SIGTERM)
     if address is None:
         ray.init(address="local", num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False,
                  log_to_driver=False)
     else:
         ray.init(address=address, log_to_driver=False)
+    # ray.init puts in a SIGTERM handler of its own (sys.exit); the caller's stays, such as evaluate's, which stops
+    # a run as Ctrl-C does and still writes its summary.
+    if previous is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, previous)
     return True
 
 

@@ -330,8 +330,17 @@ def test_shutdown_leaves_no_process(local_ray):
 @pytest.mark.slow
 def test_session_without_an_address_starts_a_local_ray_of_every_core_and_stops_it(local_ray):
     ray.shutdown()
-    with R.session(None):
-        assert R.cluster_cpus() == len(os.sched_getaffinity(0))
-        started = ray_processes()
+
+    def mine(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, mine)
+    try:
+        with R.session(None):
+            assert R.cluster_cpus() == len(os.sched_getaffinity(0))
+            assert signal.getsignal(signal.SIGTERM) is mine  # not Ray's
+            started = ray_processes()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     assert not ray.is_initialized()
     assert not left_after(started)
