@@ -997,7 +997,8 @@ def evaluate(args) -> int:
     patterns = list(args.scenarios or [])
     # Checked before --cases writes its scenario files: a refused run leaves nothing behind.
     max_workers = WORKERS_PER_CORE_MAX * (os.cpu_count() or 1)
-    if args.workers is not None and not 1 <= args.workers <= max_workers:
+    # On Ray the cluster's CPUs, not this machine's, bound the workers.
+    if args.workers is not None and (args.workers < 1 or (args.ray is None and args.workers > max_workers)):
         raise UsageError(f"--workers must be 1 to {max_workers} ({WORKERS_PER_CORE_MAX} per core), got {args.workers}")
     if args.time_limit is not None and not 0 < args.time_limit <= MAX_TIME_LIMIT_S:
         raise UsageError(f"--time-limit must be positive seconds, at most {MAX_TIME_LIMIT_S:.0f} (a week), "
@@ -1081,7 +1082,7 @@ def evaluate(args) -> int:
             jobs.append((p, s, job))
         if args.backend == "fast":
             _check_fast(jobs, args)
-        n_workers = args.workers or os.cpu_count() or 1
+        n_workers = args.workers or (None if args.ray is not None else os.cpu_count() or 1)
         interrupted = False
         previous = signal.signal(signal.SIGTERM, _interrupt)
         # A background job starts with SIGINT ignored (so no KeyboardInterrupt): take it explicitly too.
@@ -1091,7 +1092,16 @@ def evaluate(args) -> int:
         workdir = Path(args.bluesky_dir) if args.bluesky_dir else sim.DEFAULT_WORKDIR
         plugins = tuple(p.strip().upper() for p in (args.plugins or "").split(",") if p.strip())
         try:
-            if jobs and args.backend == "fast":
+            if jobs and args.ray is not None:
+                from marl_sa import ray_backend
+
+                with ray_backend.session(args.ray or None):
+                    if args.backend == "fast":
+                        crosscheck_failed = ray_backend.run_fast(jobs, run, writer, rows_file, echo, args, n_workers,
+                                                                 workdir, out)
+                    else:
+                        ray_backend.run_batch(jobs, run, rows_file, n_workers, workdir, plugins, echo=echo)
+            elif jobs and args.backend == "fast":
                 crosscheck_failed = _run_fast(jobs, run, writer, rows_file, echo, args, n_workers, workdir, out)
             elif jobs:
                 run_batch(jobs, run, rows_file, n_workers, workdir, plugins, echo=echo)
@@ -1476,6 +1486,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plugins", default="", metavar="A,B", help="more BlueSky plugins to load in every worker, "
                    "for files that use their commands (e.g. SYNTHETIC for SYN); BlueSky drops commands it does "
                    "not know without a word")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the episodes on Ray (pip install 'marl-sa[ray]'): one task per BlueSky episode, one per "
+                        "chunk of episodes with --backend fast; no ADDRESS: a local Ray on this machine's cores, else "
+                        "the cluster at ADDRESS (ray start --head prints it; auto: the one running here); --workers "
+                        "defaults to the cluster's CPUs; files, checkpoints and --out must be at the same paths on "
+                        "every node")
     p.add_argument("--merge", nargs="+", metavar="DIR", help="merge these evaluation folders into --out instead "
                    "(same as the merge subcommand)")
     p.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",

@@ -114,6 +114,7 @@ class Args:
     device: str = "cpu"
     signed_speed_deviation: bool = False  # the policy sees cas - desired, not the paper's |cas - desired|
     init_from: str | None = None  # start from this policy's weights (a fresh optimiser), not at random
+    ray: str | None = None  # the environments in Ray actors: "" a local Ray, else the cluster's address
     # The reward weights the paper leaves open (alpha_conflict, alpha_los; alpha_v = 1 is implied by its returns).
     alpha_v: float = DEFAULT_REWARD_CONFIG.alpha_v
     alpha_conflict: float = DEFAULT_REWARD_CONFIG.alpha_conflict
@@ -185,11 +186,14 @@ def _checked_section(path: str, section: str, value, defaults: dict) -> dict:
     return {k: _checked_value(path, f"{section}.{k}", v, defaults[k]) for k, v in value.items()}
 
 
+PATH_OR_NONE = ("init_from", "ray")  # settings whose default None stands for "not asked for"
+
+
 def _checked_value(path: str, name: str, value, default):
     """value as the type of the setting's default (an int where a float is due is taken as that float)."""
-    if isinstance(default, bool) or default is None and name != "init_from":
+    if isinstance(default, bool) or default is None and name not in PATH_OR_NONE:
         ok = isinstance(value, bool)
-    elif name == "init_from":
+    elif name in PATH_OR_NONE:
         ok = value is None or isinstance(value, str)
     elif isinstance(default, float):
         ok = isinstance(value, int | float) and not isinstance(value, bool)
@@ -199,7 +203,7 @@ def _checked_value(path: str, name: str, value, default):
     else:
         ok = isinstance(value, type(default))
     if not ok:
-        want = "null or a path" if name == "init_from" else type(default).__name__
+        want = "null or a string" if name in PATH_OR_NONE else type(default).__name__
         raise ValueError(f"{path}: {name} must be {want}, got {value!r}")
     return value
 
@@ -244,6 +248,12 @@ def parse_args(argv=None) -> Args:
                        help=f"reward weight {name} (default {getattr(Args, name)}; see marl_sa/reward.py)")
     p.add_argument("--lookahead-s", type=float, default=Args.lookahead_s,
                    help=f"the reward's conflict look-ahead L in s (default {Args.lookahead_s}; the paper gives none)")
+    p.add_argument("--ray", nargs="?", const="", default=Args.ray, metavar="ADDRESS",
+                   help="the environments in Ray actors, the learner in this process (pip install 'marl-sa[ray]'): "
+                        "one BlueSky per actor, or with --backend fast shards spread over the cluster's CPUs; no "
+                        "ADDRESS: a local Ray on this machine's cores, else the cluster at ADDRESS; same seed, same "
+                        "batches; a dead actor stops the run as a dead worker does. A runtime choice: a run may "
+                        "resume with or without it")
     p.add_argument("--init-from", default=None, metavar="POLICY",
                    help="initialise the weights from this policy (safetensors + JSON pair, same kind and "
                         "layers; its ownship-feature setting may differ) with a fresh optimiser")
@@ -489,6 +499,10 @@ def make_vector_env(args: Args, seed: int):
     # Case (c)'s early termination wherever case (c) is flown, as its evaluation does.
     config = EnvConfig(case=args.case, controller=ControllerConfig(
         reward=reward_cfg, remove_stopped_in_los=args.case in airspace.EARLY_TERMINATION_CASES))
+    if args.ray is not None:
+        from marl_sa.ray_backend import RayVectorEnv
+
+        return RayVectorEnv(args.envs, seed, config, backend=args.backend, address=args.ray or None)
     if args.backend == "bluesky":
         from marl_sa.vector import VectorEnv
 

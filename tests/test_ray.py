@@ -181,6 +181,14 @@ def test_fast_rows_on_ray_equal_the_in_process_ones(local_ray, tmp_path, monkeyp
     monkeypatch.setattr(E, "_run_fast", functools.partial(R.run_fast, episodes_per_task=1))
     on_ray = run(tmp_path / "ray")
     assert len(on_ray) == 4 and on_ray == here
+    monkeypatch.undo()
+    # The --ray flag itself: evaluate joins the Ray running here, flies the chunks there and leaves Ray up.
+    code, said = quiet_evaluate(cli_args(policy=["none", "tf=checkpoints/transformer-1"], cases="b", episodes=2,
+                                         time_limit=600, backend="fast", crosscheck=0, ray="", out=tmp_path / "flag"))
+    assert code == E.EXIT_OK, said
+    flag = {k: {c: v for c, v in r.items() if c != "path"} for k, r in rows_by_key(tmp_path / "flag" /
+                                                                                   "episodes.csv").items()}
+    assert flag == here and ray.is_initialized()
 
 
 def test_a_fast_task_past_its_time_is_failed_rows_not_a_hang(local_ray, tmp_path, monkeypatch):
@@ -233,6 +241,22 @@ def test_fast_rollouts_on_ray_equal_the_fast_backends(local_ray):
     with FastVectorEnv(5, 7, config) as here, R.RayVectorEnv(5, 7, config, backend="fast", envs_per_actor=2) as vec:
         assert len(vec.pids) == 3
         assert assert_same_steps(here, vec, 2 * int(MAX_EPISODE_S)) >= 5
+
+
+def test_train_with_the_ray_flag_gives_the_metrics_and_weights_of_a_run_without(local_ray, tmp_path, capsys):
+    from marl_sa import train
+
+    timing = ("env_steps_per_s", "rollout_s", "update_s")
+    runs = {}
+    for name, extra in (("here", []), ("ray", ["--ray", ""])):
+        out = tmp_path / name
+        assert train.main(["--backend", "fast", "--envs", "3", "--horizon", "24", "--updates", "2", "--threads", "1",
+                           "--seed", "3", "--out", str(out), *extra]) == 0
+        rows = E.read_rows(out / "metrics.csv")
+        runs[name] = ([{k: v for k, v in r.items() if k not in timing} for r in rows],
+                      (out / "policy.safetensors").read_bytes())
+    assert len(runs["here"][0]) == 2 and runs["ray"] == runs["here"]
+    capsys.readouterr()
 
 
 @pytest.mark.slow
