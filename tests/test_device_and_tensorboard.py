@@ -104,8 +104,10 @@ def test_a_resumed_run_logs_its_hyperparameters_at_the_env_seconds_it_resumes_fr
     _tiny(out, "--resume", "--updates", "2")
     events = EventAccumulator(str(out / "tb"))
     events.Reload()
-    assert [e.step for e in events.Tensors("hyperparameters/text_summary")] == [0, 16]
-    assert [e.step for e in events.Scalars("losses/value_loss")] == [16, 32]
+    # Each part of the run writes its own event file; the reader's order among files of the same second is not
+    # the order they were written in.
+    assert sorted(e.step for e in events.Tensors("hyperparameters/text_summary")) == [0, 16]
+    assert sorted(e.step for e in events.Scalars("losses/value_loss")) == [16, 32]
 
 
 def test_the_hyperparameter_table_keeps_a_bar_in_a_value_in_its_cell():
