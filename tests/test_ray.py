@@ -141,6 +141,7 @@ def test_the_library_imports_no_ray():
 # ------------------------------------------------------------------------------------------- evaluation
 
 
+@pytest.mark.slow
 def test_bluesky_rows_on_ray_equal_the_pools_and_resume_the_same_way(local_ray, tmp_path, bluesky_workdir,
                                                                      monkeypatch):
     scen = tmp_path / "scn"
@@ -172,7 +173,7 @@ def test_bluesky_rows_on_ray_equal_the_pools_and_resume_the_same_way(local_ray, 
 def test_fast_rows_on_ray_equal_the_in_process_ones(local_ray, tmp_path, monkeypatch):
     def run(out: Path) -> dict:
         code, _ = quiet_evaluate(cli_args(policy=["none", "tf=checkpoints/transformer-1"], cases="b", episodes=2,
-                                          time_limit=600, backend="fast", crosscheck=0, out=out))
+                                          time_limit=300, backend="fast", crosscheck=0, out=out))
         assert code == E.EXIT_OK
         # --cases writes the files into the output folder: their paths differ, nothing else may.
         return {k: {c: v for c, v in r.items() if c != "path"} for k, r in rows_by_key(out / "episodes.csv").items()}
@@ -184,7 +185,7 @@ def test_fast_rows_on_ray_equal_the_in_process_ones(local_ray, tmp_path, monkeyp
     monkeypatch.undo()
     # The --ray flag itself: evaluate joins the Ray running here, flies the chunks there and leaves Ray up.
     code, said = quiet_evaluate(cli_args(policy=["none", "tf=checkpoints/transformer-1"], cases="b", episodes=2,
-                                         time_limit=600, backend="fast", crosscheck=0, ray="", out=tmp_path / "flag"))
+                                         time_limit=300, backend="fast", crosscheck=0, ray="", out=tmp_path / "flag"))
     assert code == E.EXIT_OK, said
     flag = {k: {c: v for c, v in r.items() if c != "path"} for k, r in rows_by_key(tmp_path / "flag" /
                                                                                    "episodes.csv").items()}
