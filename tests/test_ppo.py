@@ -9,6 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from marl_sa import obs_spec
 from marl_sa.policy import PolicyConfig, make_policy
 from marl_sa.ppo import (
     NonFiniteLossError,
@@ -207,15 +208,20 @@ def test_ppo_loss_gradient_is_zero_outside_the_clip():
 # ---------------------------------------------------------------------------------------- update
 
 SMALL = PolicyConfig(d_model=32, ffn=64, heads=4, layers=1)
+# Magnitudes of a sector's features, per column of the observation spec (m, m/s, unitless).
+TYPICAL_INTRUDER = {obs_spec.DISTANCE: 9e3, obs_spec.SPEED: 40.0, obs_spec.UNSCALED: 1.0}
+TYPICAL_OWNSHIP = {obs_spec.Ownship.CAS_MPS: 72.0, obs_spec.Ownship.SPEED_DEVIATION_MPS: 20.0}
 
 
 def synthetic_batch(n=512, k_max=19, seed=0, model=None):
     g = torch.Generator().manual_seed(seed)
     counts = torch.clamp(torch.poisson(torch.full((n,), 3.0), generator=g), max=k_max).long()
     mask = torch.arange(k_max)[None] < counts[:, None]
-    intruders = torch.randn(n, k_max, 7, generator=g) * torch.tensor([9e3, 9e3, 1, 1, 1, 40, 40])
+    scale = torch.tensor([TYPICAL_INTRUDER[kind] for kind in obs_spec.INTRUDER_SCALES])
+    intruders = torch.randn(n, k_max, obs_spec.INTRUDER_DIM, generator=g) * scale
     intruders[~mask] = 0.0
-    ownship = torch.rand(n, 2, generator=g) * torch.tensor([72.0, 20.0])
+    ownship = torch.rand(n, obs_spec.OWNSHIP_DIM, generator=g) * torch.tensor([TYPICAL_OWNSHIP[c] for c in
+                                                                                obs_spec.Ownship])
     if model is None:
         actions = torch.randint(0, 3, (n,), generator=g)
         log_probs = torch.full((n,), -math.log(3))
@@ -257,7 +263,7 @@ def test_ppo_update_is_reproducible_and_padding_free():
     batch = synthetic_batch(n=300)
     pad = 11
     wide = batch._replace(
-        intruders=torch.cat([batch.intruders, torch.full((300, pad, 7), float("nan"))], 1),
+        intruders=torch.cat([batch.intruders, torch.full((300, pad, obs_spec.INTRUDER_DIM), float("nan"))], 1),
         mask=torch.cat([batch.mask, torch.zeros(300, pad, dtype=torch.bool)], 1),
     )
     weights = []
