@@ -2,9 +2,10 @@
 optionally the first of them in this process (``in_process``), which has BlueSky to itself meanwhile.
 
 The parent sees one batch for the policy per step: every agent of every environment as one row of padded
-tensors (ownship ``[B, 2]``, intruders ``[B, K, 7]``, mask ``[B, K]``), with the environment, episode and
-callsign of each row. A finished environment is reset at once inside its process, so every step is one
-simulated second of every environment. Seeds per environment derive from one seed in the parent.
+tensors (ownship ``[B, OWNSHIP_DIM]``, intruders ``[B, K, INTRUDER_DIM]``, mask ``[B, K]``; marl_sa.obs_spec),
+with the environment, episode and callsign of each row. A finished environment is reset at once inside its
+process, so every step is one simulated second of every environment. Seeds per environment derive from one
+seed in the parent.
 
 Rows that acted get ``rewards``, ``terminated`` and ``truncated`` in the order of the batch they acted on.
 A terminated row needs no next value; a truncated one (the episode's time limit) does, and since its
@@ -23,7 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.env import INTRUDER_DIM, OWNSHIP_DIM, EnvConfig
+from marl_sa.env import EnvConfig
+from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.procs import die_with_parent
 
 POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
@@ -42,8 +44,8 @@ class WorkerError(RuntimeError):
 
 
 class Batch(NamedTuple):
-    ownship: np.ndarray  # [B, 2] float32
-    intruders: np.ndarray  # [B, K, 7] float32
+    ownship: np.ndarray  # [B, OWNSHIP_DIM] float32 (marl_sa.obs_spec's columns)
+    intruders: np.ndarray  # [B, K, INTRUDER_DIM] float32
     mask: np.ndarray  # [B, K] bool, True = real intruder
     env_index: np.ndarray  # [B] int64
     episode: np.ndarray  # [B] int64, episode counter of that environment
@@ -89,7 +91,8 @@ def _pack(tick, order=None) -> tuple:
 
 
 def _unpack(pack) -> tuple:
-    """(callsigns, ownship [n, 2], intruders [n, K, 7], mask [n, K]) from ``_pack``; read-only views."""
+    """(callsigns, ownship [n, OWNSHIP_DIM], intruders [n, K, INTRUDER_DIM], mask [n, K]) from ``_pack``;
+    read-only views."""
     callsigns, k, own, intr, mask = pack
     n = len(callsigns)
     return (callsigns, np.frombuffer(own, np.float32).reshape(n, OWNSHIP_DIM),
