@@ -25,7 +25,7 @@ import numpy as np
 
 from marl_sa import geo, sim
 from marl_sa.controller import DECREASE, HOLD, INCREASE, Controller, ControllerConfig, Tick
-from marl_sa.units import EARTH_RADIUS_M, KT_TO_MPS, NM_TO_M
+from marl_sa.units import KT_TO_MPS, NM_TO_M
 
 LOG_COLUMNS = ("time_s", "callsign", "east_m", "north_m", "lat_deg", "lon_deg", "alt_m", "cas_mps",
                "desired_cas_mps", "action", "removed")
@@ -47,35 +47,15 @@ def local_view(snap: sim.Snapshot, lat0_deg: float, lon0_deg: float) -> sim.Snap
     equirectangular offsets scale east-west distances by cos(lat0) everywhere, 12 % too long at 45 N about a
     51 N centre; this conformal projection keeps every pair's distance to within 1 / cos^2(c / 2) - 1 of the
     truth (0.3 % for aircraft 600 km from the centre, 1e-5 in a 30 NM sector, where both agree). Velocities
-    and headings are turned by each aircraft's grid convergence, so that they stay consistent with it.
+    and headings are turned by each aircraft's grid convergence, so that they stay consistent with it
+    (`geo.stereographic_view`, which the fast backend's plugin_replay mode flies too).
     """
     if snap.n == 0:
         return snap
-    lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
-    lat, lon = np.radians(snap.lat_deg), np.radians(snap.lon_deg)
-    east, north = _stereographic(lat, lon, lat0, lon0)
-    # True north on the grid: the image of a small step north (south near the pole).
-    dlat = np.where(lat < np.radians(89.0), 1e-6, -1e-6)
-    e2, n2 = _stereographic(lat + dlat, lon, lat0, lon0)
-    theta = np.arctan2(np.sign(dlat) * (e2 - east), np.sign(dlat) * (n2 - north))
-    c, s = np.cos(theta), np.sin(theta)
-    ve, vn = snap.vel_mps[:, 0], snap.vel_mps[:, 1]
-    return replace(
-        snap,
-        pos_m=np.stack([east, north], axis=1),
-        vel_mps=np.stack([ve * c + vn * s, vn * c - ve * s], axis=1),
-        heading_deg=(snap.heading_deg + np.degrees(theta)) % 360.0,
-        centre_lat_deg=float(lat0_deg),
-        centre_lon_deg=float(lon0_deg),
-    )
-
-
-def _stereographic(lat, lon, lat0, lon0):
-    dlon = lon - lon0
-    cos_lat = np.cos(lat)
-    denom = np.maximum(1.0 + np.sin(lat0) * np.sin(lat) + np.cos(lat0) * cos_lat * np.cos(dlon), 1e-12)
-    k = 2.0 * EARTH_RADIUS_M / denom
-    return k * cos_lat * np.sin(dlon), k * (np.cos(lat0) * np.sin(lat) - np.sin(lat0) * cos_lat * np.cos(dlon))
+    pos, vel, heading = geo.stereographic_view(snap.lat_deg, snap.lon_deg, snap.vel_mps, snap.heading_deg,
+                                               lat0_deg, lon0_deg)
+    return replace(snap, pos_m=pos, vel_mps=vel, heading_deg=heading, centre_lat_deg=float(lat0_deg),
+                   centre_lon_deg=float(lon0_deg))
 
 
 class Advisor:

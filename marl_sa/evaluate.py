@@ -695,6 +695,28 @@ def _episode_row(policy: Policy, scenario: Scenario, job: dict, result: dict | N
     return row
 
 
+def recorder(writer, rows_file, run: _Run, echo):
+    """``record(policy, scenario, job, result, status, note=None)``: the episode's row appended and flushed at
+    once (a kill loses no finished episode), counted in ``run`` and said in one line, ending in ``note`` or
+    the wall time; it returns the row. Every runner of episodes writes its rows through one."""
+
+    def record(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str,
+               note: str | None = None) -> dict:
+        row = _episode_row(policy, scenario, job, result, status)
+        writer.writerow(row)
+        rows_file.flush()
+        run.done += 1
+        run.failed += status != "ok"
+        metrics = (f"nmacs {_float(row['nmacs']):.0f}, LoS {_float(row['los_time_s']):.0f} s, adherence "
+                   f"{_float(row['speed_adherence']):.3f}, density {_float(row['density']):.0f}"
+                   if status == "ok" else status)
+        echo(f"[{run.done}/{run.total}] {policy.label} {scenario.name}: {metrics} "
+             f"({note or (row['wall_s'] or '-') + ' s'})")
+        return row
+
+    return record
+
+
 def _spawn(ctx, k: int, workdir: Path, logs: Path, plugins: tuple[str, ...]) -> _Worker:
     parent, child = ctx.Pipe()
     p = ctx.Process(target=_worker_main, args=(child, str(workdir), str(logs / f"worker-{k}.log"), plugins,
@@ -766,17 +788,7 @@ def run_batch(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, rows_file, n
     workers = {k: _spawn(ctx, k, workdir, logs, plugins) for k in range(min(n_workers, len(pending)))}
     next_k = len(workers)
     init_failures = 0
-
-    def record(policy: Policy, scenario: Scenario, job: dict, result: dict | None, status: str) -> None:
-        row = _episode_row(policy, scenario, job, result, status)
-        writer.writerow(row)
-        rows_file.flush()
-        run.done += 1
-        run.failed += status != "ok"
-        metrics = (f"nmacs {_float(row['nmacs']):.0f}, LoS {_float(row['los_time_s']):.0f} s, adherence "
-                   f"{_float(row['speed_adherence']):.3f}, density {_float(row['density']):.0f}"
-                   if status == "ok" else status)
-        echo(f"[{run.done}/{run.total}] {policy.label} {scenario.name}: {metrics} ({row['wall_s'] or '-'} s)")
+    record = recorder(writer, rows_file, run, echo)
 
     try:
         while workers:
@@ -867,15 +879,13 @@ def _full(value) -> str:
     return repr(float(value)) if isinstance(value, float | np.floating) else str(value)
 
 
-def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows_file, echo, args, n_workers: int,
-              workdir: Path, out: Path) -> bool:
-    """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed."""
-    from marl_sa.evaluate_fast import crosscheck_mismatches, crosscheck_sample, fly, plan_of
-
+def fast_groups(jobs: list[tuple[Policy, Scenario, dict]], run: _Run):
+    """The fast backend's jobs by (policy, case, early termination), each flown as one batch: yields
+    ``(case, stop_in_los, group, model)``, model None for a baseline; a checkpoint that does not load is noted
+    in ``run.broken_policies`` and its group left out."""
     groups: dict[tuple, list] = {}
     for p, s, job in jobs:
         groups.setdefault((p.label, s.case, job["stop_in_los"]), []).append((p, s, job))
-    fast_rows: list[tuple[dict, tuple]] = []
     for (_, case, stop), group in groups.items():
         policy = group[0][0]
         model = None
@@ -887,28 +897,43 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
             except CheckpointError as err:
                 run.broken_policies[policy.label] = str(err)
                 continue
+        yield case, stop, group, model
+
+
+def fast_result(job: dict, metrics: dict) -> dict:
+    """A fast-backend episode's metrics as the result a row is made of."""
+    # Full precision, as the plugin's METRICS file writes them: the cross-check compares the numbers.
+    return {"metrics": {c: _full(metrics.get(c)) for c in METRIC_COLUMNS}, "wall_s": 0.0, "warnings": [],
+            "ended": "time_limit" if metrics["sim_time_s"] >= job["time_limit_s"] else "all_gone"}
+
+
+def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows_file, echo, args, n_workers: int,
+              workdir: Path, out: Path) -> bool:
+    """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed."""
+    from marl_sa.evaluate_fast import fly, plan_of
+
+    record = recorder(writer, rows_file, run, echo)
+    fast_rows: list[tuple[dict, tuple]] = []
+    for case, stop, group, model in fast_groups(jobs, run):
         plans = [plan_of(s) for _, s, _ in group]
         limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in group}
-        sample_seed = group[0][2]["sample_seed"]
 
         def finished(k: int, metrics: dict, group=group) -> None:
             p, s, job = group[k]
-            limit = job["time_limit_s"]
-            # Full precision, as the plugin's METRICS file writes them: the cross-check compares the numbers.
-            result = {"metrics": {c: _full(metrics.get(c)) for c in METRIC_COLUMNS}, "wall_s": 0.0, "warnings": [],
-                      "ended": "time_limit" if metrics["sim_time_s"] >= limit else "all_gone"}
-            row = _episode_row(p, s, job, result, "ok")
-            fast_rows.append((row, group[k]))
-            writer.writerow(row)
-            rows_file.flush()
-            run.done += 1
-            echo(f"[{run.done}/{run.total}] {p.label} {s.name}: nmacs {_float(row['nmacs']):.0f}, LoS "
-                 f"{_float(row['los_time_s']):.0f} s, adherence {_float(row['speed_adherence']):.3f}, density "
-                 f"{_float(row['density']):.0f} (fast)")
+            fast_rows.append((record(p, s, job, fast_result(job, metrics), "ok", note="fast"), group[k]))
 
-        fly(model, plans, case=case, stop_in_los=stop, sample_seed=sample_seed, device=args.device,
+        fly(model, plans, case=case, stop_in_los=stop, sample_seed=group[0][2]["sample_seed"], device=args.device,
             limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
             progress=finished)
+    return crosscheck(fast_rows, args, n_workers, workdir, out)
+
+
+def crosscheck(fast_rows: list[tuple[dict, tuple]], args, n_workers: int | None, workdir: Path, out: Path,
+               replay=None) -> bool:
+    """Replay a sample (``args.crosscheck``) of the fast rows' greedy episodes in BlueSky with ``replay``
+    (default: this module's `run_batch`) and print what disagrees. True: something did."""
+    from marl_sa.evaluate_fast import crosscheck_mismatches, crosscheck_sample
+
     checkable = [(row, j) for row, j in fast_rows if row["actions"] != "sampled"]
     picks = crosscheck_sample(len(checkable), args.crosscheck, np.random.default_rng(0))
     if not picks:
@@ -923,8 +948,8 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
     csv.writer(buffer).writerow(COLUMNS)
     replay_jobs = [(p, s, dict(job, backend="bluesky", track_path=None)) for _, (p, s, job) in
                    (checkable[k] for k in picks)]
-    replay = _Run(out, total=len(replay_jobs))
-    run_batch(replay_jobs, replay, buffer, n_workers, workdir, (), echo=lambda text: print(f"  {text}", flush=True))
+    (replay or run_batch)(replay_jobs, _Run(out, total=len(replay_jobs)), buffer, n_workers, workdir, (),
+                          echo=lambda text: print(f"  {text}", flush=True))
     bluesky_rows = list(csv.DictReader(buffer.getvalue().splitlines()))
     problems = crosscheck_mismatches([checkable[k][0] for k in picks], bluesky_rows)
     for line in problems:
@@ -1095,7 +1120,7 @@ def evaluate(args) -> int:
             if jobs and args.ray is not None:
                 from marl_sa import ray_backend
 
-                with ray_backend.session(args.ray or None):
+                with ray_backend.connected(args.ray or None):
                     if args.backend == "fast":
                         crosscheck_failed = ray_backend.run_fast(jobs, run, writer, rows_file, echo, args, n_workers,
                                                                  workdir, out)

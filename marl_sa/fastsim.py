@@ -360,28 +360,11 @@ def route_remaining_m(lat_deg, lon_deg, wplat_deg, wplon_deg, iactwp, n_wp):
     return first + rest
 
 
-def _stereographic(lat, lon, lat0, lon0):
-    dlon = lon - lon0
-    cos_lat = np.cos(lat)
-    denom = np.maximum(1.0 + np.sin(lat0) * np.sin(lat) + np.cos(lat0) * cos_lat * np.cos(dlon), 1e-12)
-    k = 2.0 * EARTH_RADIUS_M / denom
-    return k * cos_lat * np.sin(dlon), k * (np.cos(lat0) * np.sin(lat) - np.sin(lat0) * cos_lat * np.cos(dlon))
-
-
 def plugin_view(lat_deg, lon_deg, vel_mps, hdg_deg, lat0_deg, lon0_deg):
-    """The MARLSA plugin's local view (marl_sa.advisor.local_view's arithmetic, per aircraft here): positions on a
-    stereographic projection about (lat0, lon0), velocities and headings turned by each aircraft's grid
-    convergence. Returns (pos (N, 2), vel (N, 2), heading (N,))."""
-    lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
-    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    east, north = _stereographic(lat, lon, lat0, lon0)
-    dlat = np.where(lat < np.radians(89.0), 1e-6, -1e-6)
-    e2, n2 = _stereographic(lat + dlat, lon, lat0, lon0)
-    theta = np.arctan2(np.sign(dlat) * (e2 - east), np.sign(dlat) * (n2 - north))
-    c, s = np.cos(theta), np.sin(theta)
-    ve, vn = vel_mps[:, 0], vel_mps[:, 1]
-    return (np.stack([east, north], axis=1), np.stack([ve * c + vn * s, vn * c - ve * s], axis=1),
-            (hdg_deg + np.degrees(theta)) % 360.0)
+    """The MARLSA plugin's local view (marl_sa.advisor.local_view, through the same `geo.stereographic_view`):
+    positions on a stereographic projection about (lat0, lon0), velocities and headings turned by each
+    aircraft's grid convergence. Returns (pos (N, 2), vel (N, 2), heading (N,))."""
+    return geo.stereographic_view(lat_deg, lon_deg, vel_mps, hdg_deg, lat0_deg, lon0_deg)
 
 
 def _stack_float(value: float, fmt: str) -> float:

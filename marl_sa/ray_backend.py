@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import io
 import math
 import os
 import signal
@@ -88,7 +87,7 @@ def connect(address: str | None = None) -> bool:
 
 
 @contextlib.contextmanager
-def session(address: str | None = None) -> Iterator[None]:
+def connected(address: str | None = None) -> Iterator[None]:
     """Ray for the duration of a ``with`` block: started (or joined) on entry, shut down on exit if started here."""
     started = connect(address)
     try:
@@ -209,7 +208,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
     """``evaluate.run_batch`` on Ray: ``jobs`` on up to ``n_workers`` EpisodeActors (None: one per CPU of the
     cluster), one row appended to ``rows_file`` per finished episode."""
     ray = _ray()
-    with session(address):
+    with connected(address):
         logs = run.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         writer = csv.DictWriter(rows_file, fieldnames=list(E.COLUMNS))
@@ -227,16 +226,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
         next_k = n
         init_failures = 0
 
-        def record(policy, scenario, job, result, status) -> None:
-            row = E._episode_row(policy, scenario, job, result, status)
-            writer.writerow(row)
-            rows_file.flush()
-            run.done += 1
-            run.failed += status != "ok"
-            metrics = (f"nmacs {E._float(row['nmacs']):.0f}, LoS {E._float(row['los_time_s']):.0f} s, adherence "
-                       f"{E._float(row['speed_adherence']):.3f}, density {E._float(row['density']):.0f}"
-                       if status == "ok" else status)
-            echo(f"[{run.done}/{run.total}] {policy.label} {scenario.name}: {metrics} ({row['wall_s'] or '-'} s)")
+        record = E.recorder(writer, rows_file, run, echo)
 
         def retire(r: _Runner) -> None:
             nonlocal next_k
@@ -344,27 +334,15 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
     or runs past ``task_timeout_s`` makes a failed row of each of its episodes. True: the cross-check failed.
 
     Greedy rows equal the in-process path's; sampled actions are drawn per task, so not the same draws."""
-    from marl_sa.checkpoint import CheckpointError, load_policy
-    from marl_sa.evaluate_fast import ENVS_AT_ONCE, crosscheck_mismatches, crosscheck_sample, plan_of
+    from marl_sa.evaluate_fast import ENVS_AT_ONCE, plan_of
 
     ray = _ray()
-    with session(address):
+    with connected(address):
         task = ray.remote(num_cpus=1, max_retries=0)(fly_chunk)
         cpus = cluster_cpus()
-        groups: dict[tuple, list] = {}
-        for p, s, job in jobs:
-            groups.setdefault((p.label, s.case, job["stop_in_los"]), []).append((p, s, job))
         per_task = episodes_per_task or max(1, min(ENVS_AT_ONCE, math.ceil(len(jobs) / cpus)))
         queue = []  # (its episodes, the arguments of its task)
-        for (_, case, stop), group in groups.items():
-            policy = group[0][0]
-            model = None
-            if policy.spec not in E.BASELINES:
-                try:
-                    model = load_policy(policy.spec)[0].eval()
-                except CheckpointError as err:
-                    run.broken_policies[policy.label] = str(err)
-                    continue
+        for case, stop, group, model in E.fast_groups(jobs, run):
             model_ref = ray.put(model)
             for i in range(0, len(group), per_task):
                 chunk = group[i:i + per_task]
@@ -374,6 +352,7 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
         # No more tasks than CPUs in flight, so that a task's wall time is its own, not its wait in Ray's queue.
         in_flight: dict = {}  # ref -> (its episodes, when it was submitted)
         fast_rows: list[tuple[dict, tuple]] = []
+        record = E.recorder(writer, rows_file, run, echo)
         try:
             while queue or in_flight:
                 while queue and len(in_flight) < cpus:
@@ -395,49 +374,15 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
                         ray.cancel(ref, force=True)
                     for k, (p, s, job) in enumerate(chunk):
                         if rows is None:
-                            row = E._episode_row(p, s, job, None, f"failed: {why}")
-                            run.failed += 1
+                            record(p, s, job, None, f"failed: {why}", note="fast")
                         else:
-                            metrics = rows[k]
-                            # Full precision, as _run_fast writes them: the cross-check compares the numbers.
-                            result = {"metrics": {c: E._full(metrics.get(c)) for c in E.METRIC_COLUMNS},
-                                      "wall_s": 0.0, "warnings": [],
-                                      "ended": "time_limit" if metrics["sim_time_s"] >= job["time_limit_s"]
-                                      else "all_gone"}
-                            row = E._episode_row(p, s, job, result, "ok")
-                            fast_rows.append((row, (p, s, job)))
-                        writer.writerow(row)
-                        rows_file.flush()
-                        run.done += 1
-                        echo(f"[{run.done}/{run.total}] {p.label} {s.name}: " + (
-                            f"nmacs {E._float(row['nmacs']):.0f}, LoS {E._float(row['los_time_s']):.0f} s, "
-                            f"adherence {E._float(row['speed_adherence']):.3f}, density "
-                            f"{E._float(row['density']):.0f} (fast)" if rows is not None else row["status"]))
+                            fast_rows.append((record(p, s, job, E.fast_result(job, rows[k]), "ok", note="fast"),
+                                              (p, s, job)))
         finally:
             for ref in in_flight:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
-        checkable = [(row, j) for row, j in fast_rows if row["actions"] != "sampled"]
-        picks = crosscheck_sample(len(checkable), args.crosscheck, np.random.default_rng(0))
-        if not picks:
-            if fast_rows:
-                print("cross-check: none (" + ("sampled actions are not replayed" if not checkable
-                                               else "--crosscheck 0") + ")", flush=True)
-            return False
-        print(f"cross-check: {len(picks)} of the {len(checkable)} fast episodes replayed in BlueSky", flush=True)
-        buffer = io.StringIO()
-        csv.writer(buffer).writerow(E.COLUMNS)
-        replay_jobs = [(p, s, dict(job, backend="bluesky", track_path=None)) for _, (p, s, job) in
-                       (checkable[k] for k in picks)]
-        replay = E._Run(out, total=len(replay_jobs))
-        run_batch(replay_jobs, replay, buffer, n_workers, workdir, (), echo=lambda text: print(f"  {text}", flush=True))
-        bluesky_rows = list(csv.DictReader(buffer.getvalue().splitlines()))
-        problems = crosscheck_mismatches([checkable[k][0] for k in picks], bluesky_rows)
-        for line in problems:
-            print(f"cross-check mismatch: {line}", file=sys.stderr)
-        print(f"cross-check: {len(picks) - len(problems)} of {len(picks)} episodes agree with BlueSky"
-              + ("" if problems else " (NMACs, LoS seconds, adherence, removals by cause)"), flush=True)
-        return bool(problems)
+        return E.crosscheck(fast_rows, args, n_workers, workdir, out, replay=run_batch)
 
 
 # --------------------------------------------------------------------------------------------- training

@@ -620,8 +620,9 @@ def hang():
 '''
 
 
-@pytest.mark.slow
-def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_path, monkeypatch):
+def crash_and_hang_batch(tmp_path, monkeypatch):
+    """The arguments of a one-worker run over a file that crashes its BlueSky, one that hangs it and a good
+    one, with the hang guard short and a progress report every step (the row says where it stopped)."""
     workdir = tmp_path / "bluesky"
     (workdir / "plugins").mkdir(parents=True)
     (workdir / "plugins" / "testfaults.py").write_text(CRASH_PLUGIN)
@@ -631,11 +632,14 @@ def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_pat
     (scen / "b_hang.scn").write_text("00:00:05.00>HANG\n")
     write_scenarios(scen, ["headon"])
     monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 20.0)
-    monkeypatch.setattr(E, "PROGRESS_S", 0.0)  # a report every step: the row says where it stopped
-    code = E.evaluate(cli_args(policy=["none"], scenarios=[str(scen / n) for n in ("a_crash.scn", "b_hang.scn",
-                                                                                      "headon.scn")],
-                               out=tmp_path / "out", workers=1, plugins="TESTFAULTS", bluesky_dir=workdir,
-                               time_limit=60))
+    monkeypatch.setattr(E, "PROGRESS_S", 0.0)
+    return cli_args(policy=["none"], scenarios=[str(scen / n) for n in ("a_crash.scn", "b_hang.scn", "headon.scn")],
+                    out=tmp_path / "out", workers=1, plugins="TESTFAULTS", bluesky_dir=workdir, time_limit=60)
+
+
+@pytest.mark.slow
+def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_path, monkeypatch):
+    code = E.evaluate(crash_and_hang_batch(tmp_path, monkeypatch))
     assert code == E.EXIT_FAILED
     rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
     assert rows["a_crash"]["status"].startswith("failed: the worker process died (exit code 3)")

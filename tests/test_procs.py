@@ -34,7 +34,7 @@ def alive(pid: int) -> bool:
     """Running, not a zombie (a killed process stays in the table until its new parent reaps it)."""
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
+    except (OSError, IndexError):  # gone, or a stat line cut short as it went
         return False
     return state != "Z"
 

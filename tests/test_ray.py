@@ -28,7 +28,8 @@ from marl_sa.env import EnvConfig
 from marl_sa.vector import WorkerError
 
 from .conftest import REPO
-from .test_evaluate import CRASH_PLUGIN, SCENARIOS, cli_args, flight, write_scenarios
+from .test_evaluate import SCENARIOS, cli_args, crash_and_hang_batch, flight
+from .test_procs import alive
 
 ray = pytest.importorskip("ray")
 R = pytest.importorskip("marl_sa.ray_backend")
@@ -60,14 +61,6 @@ def descendants(pid: int) -> set[int]:
                 found.add(child)
                 todo.append(child)
     return found
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != "Z"
 
 
 def command_line(pid: int) -> str:
@@ -205,20 +198,9 @@ def test_a_fast_task_past_its_time_is_failed_rows_not_a_hang(local_ray, tmp_path
 
 @pytest.mark.slow
 def test_a_crashing_or_hanging_episode_is_a_failed_row_and_the_rest_go_on(local_ray, tmp_path, monkeypatch):
-    workdir = tmp_path / "bluesky"
-    (workdir / "plugins").mkdir(parents=True)
-    (workdir / "plugins" / "testfaults.py").write_text(CRASH_PLUGIN)
-    scen = tmp_path / "scn"
-    scen.mkdir()
-    (scen / "a_crash.scn").write_text("00:00:05.00>CRASH\n")
-    (scen / "b_hang.scn").write_text("00:00:05.00>HANG\n")
-    write_scenarios(scen, ["headon"])
-    monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 20.0)
-    monkeypatch.setattr(E, "PROGRESS_S", 0.0)  # a report every step: the row says where it stopped
+    args = crash_and_hang_batch(tmp_path, monkeypatch)
     monkeypatch.setattr(E, "run_batch", R.run_batch)
-    code, _ = quiet_evaluate(cli_args(policy=["none"], scenarios=[str(scen / n) for n in (
-        "a_crash.scn", "b_hang.scn", "headon.scn")], out=tmp_path / "out", workers=1, plugins="TESTFAULTS",
-        bluesky_dir=workdir, time_limit=60))
+    code, _ = quiet_evaluate(args)
     assert code == E.EXIT_FAILED
     rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
     assert rows["a_crash"]["status"].startswith("failed: the worker process died (actor 0 (pid ")
@@ -353,7 +335,7 @@ def test_shutdown_leaves_no_process(local_ray):
 
 
 @pytest.mark.slow
-def test_session_without_an_address_starts_a_local_ray_of_every_core_and_stops_it(local_ray):
+def test_connected_without_an_address_starts_a_local_ray_of_every_core_and_stops_it(local_ray):
     ray.shutdown()
 
     def mine(signum, frame):
@@ -361,7 +343,7 @@ def test_session_without_an_address_starts_a_local_ray_of_every_core_and_stops_i
 
     previous = signal.signal(signal.SIGTERM, mine)
     try:
-        with R.session(None):
+        with R.connected(None):
             assert R.cluster_cpus() == len(os.sched_getaffinity(0))
             assert signal.getsignal(signal.SIGTERM) is mine  # not Ray's
             started = ray_processes()
