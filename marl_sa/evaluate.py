@@ -909,22 +909,39 @@ def fast_result(job: dict, metrics: dict) -> dict:
 
 def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows_file, echo, args, n_workers: int,
               workdir: Path, out: Path) -> bool:
-    """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed."""
-    from marl_sa.evaluate_fast import fly, plan_of
+    """The jobs on the fast backend, one row each as it ends; then the BlueSky cross-check. True: it failed.
+
+    On the CPU with more than one worker, the episodes are shared among ``n_workers`` processes
+    (`evaluate_fast.fly_parallel`); on a GPU, or with one worker, they are flown here."""
+    from marl_sa.evaluate_fast import Flight, fly, fly_parallel, plan_of
 
     record = recorder(writer, rows_file, run, echo)
     fast_rows: list[tuple[dict, tuple]] = []
-    for case, stop, group, model in fast_groups(jobs, run):
-        plans = [plan_of(s) for _, s, _ in group]
-        limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in group}
+    groups = list(fast_groups(jobs, run))
 
-        def finished(k: int, metrics: dict, group=group) -> None:
-            p, s, job = group[k]
-            fast_rows.append((record(p, s, job, fast_result(job, metrics), "ok", note="fast"), group[k]))
+    def finished(group: list, k: int, metrics: dict) -> None:
+        p, s, job = group[k]
+        fast_rows.append((record(p, s, job, fast_result(job, metrics), "ok", note="fast"), group[k]))
 
-        fly(model, plans, case=case, stop_in_los=stop, sample_seed=group[0][2]["sample_seed"], device=args.device,
-            limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
-            progress=finished)
+    def seeds(group: list) -> tuple[int, ...] | None:
+        return None if group[0][2]["sample_seed"] is None else tuple(job["sample_seed"] for _, _, job in group)
+
+    if n_workers > 1 and args.device == "cpu":
+        flights = [Flight(None if model is None else group[0][0].spec, tuple(plan_of(s) for _, s, _ in group),
+                          case, stop, tuple(job["time_limit_s"] for _, _, job in group), seeds(group))
+                   for case, stop, group, model in groups]
+
+        def lost(f: int, k: int, why: str) -> None:
+            p, s, job = groups[f][2][k]
+            record(p, s, job, None, f"failed: {why}", note="fast")
+
+        fly_parallel(flights, n_workers, lambda f, k, metrics: finished(groups[f][2], k, metrics), lost)
+    else:
+        for case, stop, group, model in groups:
+            limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in group}
+            fly(model, [plan_of(s) for _, s, _ in group], case=case, stop_in_los=stop, sample_seeds=seeds(group),
+                device=args.device, limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
+                progress=lambda k, metrics, group=group: finished(group, k, metrics))
     return crosscheck(fast_rows, args, n_workers, workdir, out)
 
 

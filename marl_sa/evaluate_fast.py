@@ -15,8 +15,11 @@ unknown), the ``mvp`` baseline (BlueSky's own resolution), and any plan fastsim 
 from __future__ import annotations
 
 import math
+import os
+import signal
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,41 +46,46 @@ def plan_of(scenario) -> airspace.EpisodePlan:
 
 
 def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los: bool,
-        limit_s: Callable[[airspace.EpisodePlan], float], sample_seed: int | None = None,
+        limit_s: Callable[[airspace.EpisodePlan], float], sample_seeds: Sequence[int] | None = None,
         envs_at_once: int = ENVS_AT_ONCE, progress: Callable[[int, dict], None] | None = None,
         device: str = "cpu") -> list[dict]:
     """The metrics row of each plan's episode, in plan order. ``model`` None: no advisories (policy none).
 
     ``limit_s(plan)``: the episode's time limit, as the BlueSky path sets it. Actions are the policy's most
-    likely ones, or drawn with a CPU generator seeded by ``sample_seed``. ``progress(queue_index, row)`` is
+    likely ones, or, with ``sample_seeds`` (one per plan), drawn from it by one generator per episode seeded
+    by its entry (`draw_actions`): an episode's draws do not depend on which episodes fly beside it, so the
+    rows are the same for any ``envs_at_once`` and any number of workers. ``progress(queue_index, row)`` is
     called as each episode ends. ``device`` (one of ``policy.DEVICES``) is where the batched forward pass
     runs; ``model`` is moved there. Raises ValueError for "cuda" where torch sees no GPU."""
-    import torch
-
     from marl_sa.controller import ControllerConfig
     from marl_sa.env import EnvConfig
     from marl_sa.fastsim import NO_ADVISORY, FastVectorEnv
-    from marl_sa.policy import policy_actions, resolve_device
+    from marl_sa.policy import policy_actions, policy_probabilities, resolve_device
 
+    if sample_seeds is not None and len(sample_seeds) != len(plans):
+        raise ValueError(f"sample_seeds: one per plan ({len(plans)}), got {len(sample_seeds)}")
     target = resolve_device(device)
     if model is not None:
         model.to(target)
     config = EnvConfig(case=case, controller=ControllerConfig(remove_stopped_in_los=stop_in_los))
     env = FastVectorEnv(max(1, min(envs_at_once, len(plans))), 0, config, plans=list(plans), limit_s=limit_s,
                         plugin_replay=True)
-    generator = torch.Generator().manual_seed(sample_seed) if sample_seed is not None else None
+    generators: dict[int, np.random.Generator] = {}
     rows: dict[int, dict] = {}
     t0 = time.perf_counter()
     batch = env.reset()
     while not env.queue_done:
         if model is None:
             actions = np.full(len(batch.callsigns), NO_ADVISORY, dtype=np.int64)
+        elif sample_seeds is None:
+            actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask)
         else:
-            actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask,
-                                     deterministic=generator is None, generator=generator)
+            probs = policy_probabilities(model, batch.ownship, batch.intruders, batch.mask)
+            actions = draw_actions(probs, env.queue_indices[batch.env_index], sample_seeds, generators)
         out = env.step(actions)
         for ep in out.episodes:
             rows[ep["queue_index"]] = ep
+            generators.pop(ep["queue_index"], None)
             if progress is not None:
                 progress(ep["queue_index"], ep)
         batch = out.batch
@@ -86,6 +94,132 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     for r in rows.values():
         r["wall_s"] = wall_s  # the run's wall time per episode: they are flown together
     return [rows[k] for k in range(len(plans))]
+
+
+def draw_actions(probs: np.ndarray, episode_of_row: np.ndarray, seeds: Sequence[int],
+                 generators: dict[int, np.random.Generator]) -> np.ndarray:
+    """One action per row (int64 [B]) drawn from ``probs`` [B, A] by inverse CDF: each row's uniform comes
+    from the generator of its episode (``episode_of_row``, indices into ``seeds``), created from its seed on
+    first use and kept in ``generators``; an episode's rows take their uniforms in batch order."""
+    actions = np.zeros(len(probs), dtype=np.int64)
+    if not len(probs):
+        return actions
+    order = np.argsort(episode_of_row, kind="stable")
+    episodes, starts = np.unique(episode_of_row[order], return_index=True)
+    uniforms = np.empty(len(probs))
+    for q, lo, hi in zip(episodes.tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)], strict=True):
+        g = generators.get(q)
+        if g is None:
+            g = generators[q] = np.random.default_rng(int(seeds[q]))
+        uniforms[order[lo:hi]] = g.random(hi - lo)
+    actions[:] = (uniforms[:, None] >= np.cumsum(probs, axis=1)[:, :-1]).sum(axis=1)
+    return actions
+
+
+@dataclass(frozen=True)
+class Flight:
+    """One batch of the fast backend's work: ``plans`` flown with one policy (``policy``, a checkpoint as
+    `checkpoint.load_policy` takes it; None: no advisories), as `fly` flies them."""
+    policy: str | None
+    plans: tuple[airspace.EpisodePlan, ...]
+    case: str
+    stop_in_los: bool
+    limits_s: tuple[float, ...]  # each plan's time limit
+    sample_seeds: tuple[int, ...] | None = None
+
+
+def fly_parallel(flights: Sequence[Flight], n_workers: int, on_row: Callable[[int, int, dict], None],
+                 on_lost: Callable[[int, int, str], None], envs_at_once: int = ENVS_AT_ONCE,
+                 poll_s: float = 1.0) -> None:
+    """The flights' episodes on ``n_workers`` worker processes, each flying every n-th plan of each flight
+    (one torch thread each: the processes are the parallelism). ``on_row(flight, k, metrics)`` is called in
+    this process as each episode ends, plan k of flight ``flight``; ``on_lost(flight, k, why)`` for each
+    episode of a worker that died or failed before finishing it, while the other workers go on. A worker dies
+    with this process (`procs.die_with_parent`). Rows equal `fly`'s for the same plans, greedy or sampled."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")  # never fork a process that holds torch's threads
+    workers: dict = {}  # connection -> (process, its pending (flight, k), worker number)
+    try:
+        for w in range(max(1, n_workers)):
+            share = [(f, list(range(w, len(flight.plans), n_workers))) for f, flight in enumerate(flights)]
+            share = [(f, ks) for f, ks in share if ks]
+            if not share:
+                continue
+            receive, send = ctx.Pipe(duplex=False)
+            process = ctx.Process(target=_fly_worker, args=(send, os.getpid(), flights, share, envs_at_once),
+                                  name=f"marl-sa-fast-{w}", daemon=True)
+            process.start()
+            send.close()
+            workers[receive] = (process, {(f, k) for f, ks in share for k in ks}, w)
+        while workers:
+            for conn in wait(list(workers), timeout=poll_s):
+                process, pending, w = workers[conn]
+                try:
+                    message = conn.recv()
+                except (EOFError, OSError):
+                    message = ("died", None)
+                if message[0] == "row":
+                    _, f, k, metrics = message
+                    pending.discard((f, k))
+                    on_row(f, k, metrics)
+                    continue
+                del workers[conn]
+                process.join(5.0)
+                if message[0] == "error":
+                    why = f"fast worker {w} (pid {process.pid}) failed: {message[1]}"
+                else:
+                    why = f"fast worker {w} (pid {process.pid}) {_death(process.exitcode)}"
+                for f, k in sorted(pending):
+                    on_lost(f, k, why)
+    finally:
+        for process, _, _ in workers.values():
+            if process.is_alive():
+                process.kill()
+            process.join(5.0)
+
+
+def _key(plan: airspace.EpisodePlan) -> tuple:
+    return plan.case, plan.seed, plan.index
+
+
+def _death(exitcode: int | None) -> str:
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"was killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"was killed by signal {-exitcode}"
+    return f"exited with code {exitcode} before its episodes were done"
+
+
+def _fly_worker(conn, parent_pid: int, flights: Sequence[Flight], share: list[tuple[int, list[int]]],
+                envs_at_once: int) -> None:
+    """A `fly_parallel` worker: its share of each flight flown with `fly`, a ("row", flight, k, metrics)
+    message per episode, then ("done",); ("error", text) if something raised."""
+    from marl_sa.procs import die_with_parent
+
+    die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    try:
+        import torch
+
+        from marl_sa.checkpoint import load_policy
+
+        torch.set_num_threads(1)
+        for f, ks in share:
+            flight = flights[f]
+            model = None if flight.policy is None else load_policy(flight.policy)[0].eval()
+            limits = {_key(flight.plans[k]): flight.limits_s[k] for k in ks}
+            fly(model, [flight.plans[k] for k in ks], case=flight.case, stop_in_los=flight.stop_in_los,
+                limit_s=lambda plan, limits=limits: limits[_key(plan)], envs_at_once=envs_at_once,
+                sample_seeds=None if flight.sample_seeds is None else [flight.sample_seeds[k] for k in ks],
+                progress=lambda q, row, f=f, ks=ks: conn.send(("row", f, ks[q], row)))
+        conn.send(("done",))
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, whose rows say it
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
 
 
 def crosscheck_sample(n_episodes: int, k: int | None, rng: np.random.Generator) -> list[int]:

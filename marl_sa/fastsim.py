@@ -595,6 +595,11 @@ class FastVectorEnv:
         """Plans taken from the queue so far (started episodes, the finished ones included)."""
         return self._queue_taken
 
+    @property
+    def queue_indices(self) -> np.ndarray:
+        """Each environment's current episode as its position in the plan queue (-1: none yet), a copy."""
+        return self._queue_index.copy()
+
     def __enter__(self):
         return self
 

@@ -164,6 +164,10 @@ class ActorCritic(nn.Module):
         logits, value = self(ownship, intruders, mask)
         return (*act_on_logits(logits, action, deterministic, generator), value)
 
+    def action_logits(self, ownship: torch.Tensor, intruders: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The policy's logits [B, n_actions] alone, for acting: the plugin and the fast evaluation."""
+        return self(ownship, intruders, mask)[0]
+
 
 def act_on_logits(
     logits: torch.Tensor,
@@ -260,18 +264,33 @@ class EncoderLayer(nn.Module):
         no softmax is empty.
         """
         d = x.shape[1]
-        h, dh = self.heads, d // self.heads
         w, b = self.attn_in.weight, self.attn_in.bias
-        kv = F.linear(x, w[d:], b[d:])  # [M, 2d]
+        return self._attend(F.linear(x[:batch], w[:d], b[:d]), F.linear(x, w[d:], b[d:]), seg, batch)
+
+    def cls_output(self, cls: torch.Tensor, token_kv: torch.Tensor, seg: torch.Tensor) -> torch.Tensor:
+        """This layer's `cls_only` output [B, d] from the `[CLS]` rows [B, d] and the key/value projections
+        [N, 2d] of the intruder tokens (packed; seg[n] = sequence of token n), computed by the caller."""
+        batch, d = cls.shape
+        w, b = self.attn_in.weight, self.attn_in.bias
+        kv = torch.cat([F.linear(cls, w[d:], b[d:]), token_kv])
+        seg = torch.cat([torch.arange(batch, device=cls.device), seg])
+        x = self.norm1(cls + self.attn_out(self._attend(F.linear(cls, w[:d], b[:d]), kv, seg, batch)))
+        return self.norm2(x + self.ff_out(F.gelu(self.ff_in(x))))
+
+    def _attend(self, q: torch.Tensor, kv: torch.Tensor, seg: torch.Tensor, batch: int) -> torch.Tensor:
+        """The heads' attention [B, d] of the B queries q [B, d] (unscaled) over the packed keys and values
+        kv [M, 2d] of their sequences (seg [M])."""
+        d = q.shape[1]
+        h, dh = self.heads, d // self.heads
         k, v = kv[:, :d], kv[:, d:]
-        q = F.linear(x[:batch], w[:d], b[:d]) * (1.0 / math.sqrt(dh))  # [B, d]
+        q = q * (1.0 / math.sqrt(dh))
         scores = (q.index_select(0, seg) * k).view(-1, h, dh).sum(-1)  # [M, h]
         # Shift by each sequence's largest score (a constant for the softmax, so outside autograd).
         top = scores.new_full((batch, h), -math.inf).scatter_reduce(
             0, seg[:, None].expand(-1, h), scores.detach(), "amax")
         e = (scores - top.index_select(0, seg)).exp()
         weights = e / e.new_zeros(batch, h).index_add(0, seg, e).index_select(0, seg)
-        return x.new_zeros(batch, h, dh).index_add(0, seg, weights[:, :, None] * v.view(-1, h, dh)).view(batch, d)
+        return q.new_zeros(batch, h, dh).index_add(0, seg, weights[:, :, None] * v.view(-1, h, dh)).view(batch, d)
 
 
 def _unpack(packed: torch.Tensor, pos: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -332,6 +351,43 @@ class TransformerPolicy(ActorCritic):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         cls = self.encode(ownship, intruders, mask)
         return self.policy_head(cls), self.value_head(cls.detach() if self.detach_critic else cls).squeeze(-1)
+
+    def action_logits(self, ownship: torch.Tensor, intruders: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The policy's logits alone. With one encoder layer and no autograd, the intruder tokens' keys and
+        values come from `_folded_token_kv`: the same function of the features in a fraction of the work."""
+        if len(self.encoder) != 1 or torch.is_grad_enabled():
+            return super().action_logits(ownship, intruders, mask)
+        _check_inputs(ownship, intruders, mask)
+        batch, n_slots = mask.shape
+        real = mask.reshape(-1).nonzero().squeeze(1)
+        intr = intruders.reshape(-1, INTRUDER_DIM).index_select(0, real)  # [N, INTRUDER_DIM], unscaled
+        base = self.base_token.expand(batch, -1)
+        cls = self.cls_norm(F.gelu(self.cls_proj(torch.cat([base, self.scale_ownship(ownship)], dim=-1))))
+        seg = real // max(n_slots, 1)
+        return self.policy_head(self.encoder[0].cls_output(cls, self._folded_token_kv(intr), seg))
+
+    def _folded_token_kv(self, intr: torch.Tensor) -> torch.Tensor:
+        """The first layer's key/value projections [N, 2d] of intruder features [N, INTRUDER_DIM] (unscaled),
+        W_kv LayerNorm(W_p (x * scale) + b_p) + b_kv, through the features' 8 dimensions instead of d.
+
+        The token before the layer norm is affine in the features, y = W x + b, and so is its centred form,
+        y - mean(y) = C x + c. The norm divides that by sigma(x) = sqrt(|C x + c|^2 / d + eps), a quadratic
+        form of [x, 1], and applies gamma and beta; so W_kv LN(y) + b_kv = (G [x, 1]) / sigma(x) + k0, with
+        G = W_kv diag(gamma) [C, c] [2d, 8] and k0 = W_kv beta + b_kv. Exact algebra; only rounding differs
+        from `encode` (tests/test_policy.py holds the two together)."""
+        d = self.cfg.d_model
+        norm, layer = self.intruder_norm, self.encoder[0]
+        w_p = self.intruder_proj.weight * self.intruder_scale  # [d, F]
+        b_p = self.intruder_proj.bias
+        centred = torch.cat([w_p - w_p.mean(0, keepdim=True), (b_p - b_p.mean())[:, None]], dim=1)  # [d, F + 1]
+        w_kv, b_kv = layer.attn_in.weight[d:], layer.attn_in.bias[d:]
+        g = (w_kv * norm.weight) @ centred  # [2d, F + 1]
+        k0 = w_kv @ norm.bias + b_kv  # [2d]
+        x1 = torch.cat([intr, intr.new_ones(intr.shape[0], 1)], dim=1)  # [N, F + 1]
+        quad = centred.double().T @ centred.double()  # [F + 1, F + 1]: |C x + c|^2 = x1 quad x1
+        x1d = x1.double()
+        inv_sigma = ((x1d @ quad * x1d).sum(1) / d + norm.eps).rsqrt().to(intr.dtype)
+        return torch.addmm(k0, x1 * inv_sigma[:, None], g.T)
 
 
 class AttentionPolicy(ActorCritic):
@@ -408,9 +464,23 @@ def policy_actions(
     if ownship.ndim == 2 and ownship.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     with torch.inference_mode():
-        logits, _ = model(ownship, intruders, mask)
+        logits = model.action_logits(ownship, intruders, mask)
         action, _, _ = act_on_logits(logits.cpu(), deterministic=deterministic, generator=generator)
     return action.numpy().astype(np.int64)
+
+
+def policy_probabilities(model: ActorCritic, ownship_np: np.ndarray, intruders_np: np.ndarray,
+                         mask_np: np.ndarray) -> np.ndarray:
+    """The policy's action probabilities (float64 [B, n_actions]) for numpy features, on the CPU: for a caller
+    that draws its own actions (one generator per episode, so that a draw does not depend on the batch)."""
+    device = next(model.parameters()).device
+    ownship = torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device)
+    if ownship.ndim == 2 and ownship.shape[0] == 0:
+        return np.zeros((0, model.cfg.n_actions), dtype=np.float64)
+    intruders = torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device)
+    mask = torch.as_tensor(np.asarray(mask_np, dtype=bool), device=device)
+    with torch.inference_mode():
+        return torch.softmax(model.action_logits(ownship, intruders, mask).cpu().double(), dim=-1).numpy()
 
 
 def resolve_device(name: str) -> torch.device:

@@ -316,12 +316,12 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
 # -------------------------------------------------------------------------------- evaluation: fast backend
 
 
-def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seed: int | None,
+def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seeds: list[int] | None,
               limits: dict[tuple, float]) -> list[dict]:
     """A Ray task's chunk of fast-backend episodes: ``evaluate_fast.fly`` over ``plans``, their metrics rows."""
     from marl_sa.evaluate_fast import fly
 
-    return fly(model, plans, case=case, stop_in_los=stop_in_los, sample_seed=sample_seed,
+    return fly(model, plans, case=case, stop_in_los=stop_in_los, sample_seeds=sample_seeds,
                limit_s=lambda plan: limits[(plan.case, plan.seed, plan.index)])
 
 
@@ -333,7 +333,7 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
     CPUs, one row each as its task ends; then the BlueSky cross-check of a sample (`run_batch`). A task that dies
     or runs past ``task_timeout_s`` makes a failed row of each of its episodes. True: the cross-check failed.
 
-    Greedy rows equal the in-process path's; sampled actions are drawn per task, so not the same draws."""
+    Rows equal the in-process path's, greedy or sampled (each episode draws from its own generator)."""
     from marl_sa.evaluate_fast import ENVS_AT_ONCE, plan_of
 
     ray = _ray()
@@ -347,8 +347,9 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
             for i in range(0, len(group), per_task):
                 chunk = group[i:i + per_task]
                 limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in chunk}
-                queue.append((chunk, (model_ref, [plan_of(s) for _, s, _ in chunk], case, stop,
-                                      group[0][2]["sample_seed"], limits)))
+                sample_seeds = None if chunk[0][2]["sample_seed"] is None else [j["sample_seed"] for _, _, j in chunk]
+                queue.append((chunk, (model_ref, [plan_of(s) for _, s, _ in chunk], case, stop, sample_seeds,
+                                      limits)))
         # No more tasks than CPUs in flight, so that a task's wall time is its own, not its wait in Ray's queue.
         in_flight: dict = {}  # ref -> (its episodes, when it was submitted)
         fast_rows: list[tuple[dict, tuple]] = []

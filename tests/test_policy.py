@@ -276,3 +276,26 @@ def test_compiled_encoder_gives_the_same_outputs_and_gradients():
             torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
     attention = model_of("attention", **SMALL)
     assert compile_encoder(attention) is attention  # nothing to compile
+
+
+@pytest.mark.parametrize("signed", [False, True])
+@pytest.mark.parametrize("k_max", [0, 3, 19])
+def test_folded_action_logits_are_the_encoders_logits(signed, k_max):
+    """The one-layer transformer acts through `_folded_token_kv` (keys and values through the features' 8
+    dimensions): the same logits as the encoder up to rounding, on paper-sized and on small layers with
+    layer norms that are not the identity; with autograd on, or with two layers, it is the forward pass."""
+    for kw in ({}, SMALL):
+        model = model_of("transformer", signed_speed_deviation=signed, **kw)
+        with torch.no_grad():
+            for norm in (model.intruder_norm, model.cls_norm, model.encoder[0].norm1):
+                norm.weight.normal_(1.0, 0.3)
+                norm.bias.normal_(0.0, 0.3)
+        ownship, intruders, mask = features([min(k, k_max) for k in (0, 1, 2, 3, 19, 0, 7)], k_max, seed=3)
+        with torch.inference_mode():
+            reference = model(ownship, intruders, mask)[0]
+            folded = model.action_logits(ownship, intruders, mask)
+        assert torch.allclose(folded, reference, atol=1e-5, rtol=1e-5), (folded - reference).abs().max()
+        assert torch.equal(model.action_logits(ownship, intruders, mask), model(ownship, intruders, mask)[0])
+    deep = model_of("transformer", layers=2)
+    with torch.inference_mode():
+        assert torch.equal(deep.action_logits(ownship, intruders, mask), deep(ownship, intruders, mask)[0])
