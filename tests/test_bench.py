@@ -53,3 +53,16 @@ def test_fastsim_bench_measures_every_environment_count(tmp_path):
     bad = subprocess.run([sys.executable, "experiments/bench_fastsim.py", "--skip-bluesky", "--fast-envs", "0"],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "must be positive" in bad.stderr
+
+
+@pytest.mark.slow
+def test_eval_bench_times_both_backends_on_the_same_episodes(tmp_path):
+    out = tmp_path / "bench.json"
+    res = subprocess.run([sys.executable, "experiments/bench_eval.py", "--case", "b", "--episodes", "1",
+                          "--fast-episodes", "3", "--time-limit", "120", "--workers", "1", "--out",
+                          str(tmp_path / "runs"), "--json", str(out)],
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert data["rows_agree"] and data["bluesky"]["episodes"] == 1 and data["fast"]["episodes"] == 3
+    assert data["fast_vs_bluesky"] > 0 and "the 1 episodes both flew agree" in res.stdout
