@@ -36,6 +36,12 @@ ARMS: dict[str, list[str]] = {
     "vnorm-sepclip": ["--value-norm", "true", "--critic-grad", "separate_clip"],
     "vnorm-detach": ["--value-norm", "true", "--critic-grad", "detach"],
     "vnorm-lrlinear": ["--value-norm", "true", "--lr-schedule", "linear"],
+    # The third round, on top of the recipe (value normalisation, 128 minibatches an epoch); the last arm is
+    # not an open choice but the documented departure, the signed speed deviation, at the same budget.
+    "recipe-detach": ["--value-norm", "true", "--num-minibatches", "128", "--critic-grad", "detach"],
+    "recipe-sepclip": ["--value-norm", "true", "--num-minibatches", "128", "--critic-grad", "separate_clip"],
+    "recipe-lrlinear": ["--value-norm", "true", "--num-minibatches", "128", "--lr-schedule", "linear"],
+    "recipe-signed": ["--value-norm", "true", "--num-minibatches", "128", "--signed-speed-deviation"],
 }
 
 
