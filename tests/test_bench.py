@@ -66,3 +66,11 @@ def test_eval_bench_times_both_backends_on_the_same_episodes(tmp_path):
     data = json.loads(out.read_text())
     assert data["rows_agree"] and data["bluesky"]["episodes"] == 1 and data["fast"]["episodes"] == 3
     assert data["fast_vs_bluesky"] > 0 and "the 1 episodes both flew agree" in res.stdout
+
+
+@pytest.mark.slow
+def test_act_bench_compares_the_two_ways_to_the_logits():
+    res = subprocess.run([sys.executable, "experiments/bench_act.py", "--case", "b", "--episodes", "2", "--every",
+                          "50", "--repeats", "1"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "action_logits" in res.stdout and "most likely action differs in 0 of" in res.stdout, res.stdout
