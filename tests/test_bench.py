@@ -74,3 +74,23 @@ def test_act_bench_compares_the_two_ways_to_the_logits():
                           "50", "--repeats", "1"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "action_logits" in res.stdout and "most likely action differs in 0 of" in res.stdout, res.stdout
+
+
+def test_targets_reads_each_seed_and_the_mean_of_the_seeds(tmp_path):
+    header = "policy,weights_seed,case,aircraft,nmacs,los_time_s,speed_adherence,hover_share,removed_eta,actions,status"
+    rows = ["tf,0,a,10,0,100,0.8,0.0,0,greedy,ok", "tf,0,a,10,0,300,0.6,0.1,1,greedy,ok",
+            "tf,1,a,20,1,900,0.9,0.0,0,greedy,ok", "tf,1,a,20,0,0,0.1,0.0,9,sampled,ok",
+            "tf,1,a,20,5,0,0.0,0.0,0,greedy,failed: x", "none,,a,10,1,5000,1.0,0.0,0,,ok"]
+    (tmp_path / "episodes.csv").write_text("\n".join([header, *rows]) + "\n")
+    res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "tf"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in res.stdout.splitlines()
+             if line.startswith("| a")}
+    assert "| 2 | 0.000 | 0.700 | 200 | 0.050 | 0.050 |" in lines["a", "0"]
+    assert "| 1 | 1.000 | 0.900 | 900 | 0.000 | 0.000 |" in lines["a", "1"]
+    # The mean of the two seeds' means, each seed counting once.
+    assert "| 3 | 0.500 (not met) | 0.800 (met) | 550 (met) | 0.025 (met) | 0.025 |" in lines["a", "mean"]
+    res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "none"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "| a | - | 1 | 1.000" in res.stdout, res.stdout + res.stderr
