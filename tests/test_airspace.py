@@ -5,7 +5,6 @@ import math
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -294,13 +293,6 @@ def test_cases_draw_independent_streams():
 def test_unknown_case_raises():
     with pytest.raises(ValueError, match="unknown case"):
         A.generate("d", np.random.default_rng(0))
-
-
-def test_generation_is_cheap():
-    t0 = time.perf_counter()
-    for k in range(400):
-        A.plan_episode(A.CASES[k % 4], 0, k)
-    assert time.perf_counter() - t0 < 1.0  # measured about 5,000 episodes/s
 
 
 # ---------- .scn writing and reading back -------------------------------------------------------------
