@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import csv
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from marl_sa import evaluate as ev
 from marl_sa import verify
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -96,3 +99,12 @@ def test_rows_name_the_files_relative_to_the_working_directory(results):
     none = next(r for r in rows if r["policy"] == "none")
     assert none["policy_spec"] == "none"
     assert ev.recorded_path("/") == "/"
+
+
+@pytest.mark.slow
+def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpoints(capsys):
+    # Two rows of each column of the README's table (none, and each weight seed of the recipe), flown again
+    # from the generator's files with the committed checkpoints: every metric as committed.
+    code = verify.main([str(REPO / "experiments" / "results" / "recipe"), "--rows", "2"])
+    out = capsys.readouterr().out
+    assert code == verify.EXIT_OK, out
