@@ -3,11 +3,11 @@
     python experiments/targets.py experiments/results/recipe --policy transformer-1
     python experiments/targets.py runs/eval --policy transformer-1 --actions sampled
 
-For every case in DIR/episodes.csv (ok rows of ``--policy`` with ``--actions``; a baseline's rows have
-none): episodes, weight seeds, and per seed and over the seeds (the mean of the seeds' means, as the
-paper's table averages its seeds) NMACs per episode, speed adherence, LoS seconds, the share of aircraft removed at their ETA + 20 min and
-the share of aircraft-seconds hovering, each against its target. The paper's lambda-return target is a
-training number: `plots curves` and the runs' metrics.csv show it.
+For every case in DIR/episodes.csv (ok rows of ``--policy`` with ``--actions``; a baseline's rows have none):
+episodes, weight seeds, and per seed and over the seeds (the mean of the seeds' means, as the paper's table
+averages its seeds) NMACs per episode, speed adherence, LoS seconds, the share of aircraft removed at their
+ETA + 20 min and the share of aircraft-seconds hovering, each against its target. The paper's lambda-return
+target is a training number: `plots curves` and the runs' metrics.csv show it.
 """
 
 from __future__ import annotations
