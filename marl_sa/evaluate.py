@@ -900,6 +900,11 @@ def fast_groups(jobs: list[tuple[Policy, Scenario, dict]], run: _Run):
         yield case, stop, group, model
 
 
+def sample_seeds_of(group: list[tuple[Policy, Scenario, dict]]) -> tuple[int, ...] | None:
+    """Each episode's seed for its sampled advisories (`evaluate_fast.fly`), None when they are greedy."""
+    return None if group[0][2]["sample_seed"] is None else tuple(job["sample_seed"] for _, _, job in group)
+
+
 def fast_result(job: dict, metrics: dict) -> dict:
     """A fast-backend episode's metrics as the result a row is made of."""
     # Full precision, as the plugin's METRICS file writes them: the cross-check compares the numbers.
@@ -913,7 +918,7 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
 
     On the CPU with more than one worker, the episodes are shared among ``n_workers`` processes
     (`evaluate_fast.fly_parallel`); on a GPU, or with one worker, they are flown here."""
-    from marl_sa.evaluate_fast import Flight, fly, fly_parallel, plan_of
+    from marl_sa.evaluate_fast import Flight, fly, fly_parallel, limits_of, plan_of
 
     record = recorder(writer, rows_file, run, echo)
     fast_rows: list[tuple[dict, tuple]] = []
@@ -923,12 +928,9 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
         p, s, job = group[k]
         fast_rows.append((record(p, s, job, fast_result(job, metrics), "ok", note="fast"), group[k]))
 
-    def seeds(group: list) -> tuple[int, ...] | None:
-        return None if group[0][2]["sample_seed"] is None else tuple(job["sample_seed"] for _, _, job in group)
-
     if n_workers > 1 and args.device == "cpu":
         flights = [Flight(None if model is None else group[0][0].spec, tuple(plan_of(s) for _, s, _ in group),
-                          case, stop, tuple(job["time_limit_s"] for _, _, job in group), seeds(group))
+                          case, stop, tuple(job["time_limit_s"] for _, _, job in group), sample_seeds_of(group))
                    for case, stop, group, model in groups]
 
         def lost(f: int, k: int, why: str) -> None:
@@ -938,9 +940,9 @@ def _run_fast(jobs: list[tuple[Policy, Scenario, dict]], run: _Run, writer, rows
         fly_parallel(flights, n_workers, lambda f, k, metrics: finished(groups[f][2], k, metrics), lost)
     else:
         for case, stop, group, model in groups:
-            limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in group}
-            fly(model, [plan_of(s) for _, s, _ in group], case=case, stop_in_los=stop, sample_seeds=seeds(group),
-                device=args.device, limit_s=lambda plan, limits=limits: limits[(plan.case, plan.seed, plan.index)],
+            plans = [plan_of(s) for _, s, _ in group]
+            fly(model, plans, case=case, stop_in_los=stop, sample_seeds=sample_seeds_of(group), device=args.device,
+                limit_s=limits_of(plans, [job["time_limit_s"] for _, _, job in group]),
                 progress=lambda k, metrics, group=group: finished(group, k, metrics))
     return crosscheck(fast_rows, args, n_workers, workdir, out)
 

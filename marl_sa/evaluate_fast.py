@@ -180,8 +180,12 @@ def fly_parallel(flights: Sequence[Flight], n_workers: int, on_row: Callable[[in
             process.join(5.0)
 
 
-def _key(plan: airspace.EpisodePlan) -> tuple:
-    return plan.case, plan.seed, plan.index
+def limits_of(plans: Sequence[airspace.EpisodePlan], limits_s: Sequence[float]
+              ) -> Callable[[airspace.EpisodePlan], float]:
+    """`fly`'s ``limit_s``: each plan's time limit, ``limits_s[k]`` for ``plans[k]``, looked up by the plan's
+    (case, seed, index)."""
+    by_key = {(p.case, p.seed, p.index): limit for p, limit in zip(plans, limits_s, strict=True)}
+    return lambda plan: by_key[(plan.case, plan.seed, plan.index)]
 
 
 def _death(exitcode: int | None) -> str:
@@ -210,9 +214,9 @@ def _fly_worker(conn, parent_pid: int, flights: Sequence[Flight], share: list[tu
         for f, ks in share:
             flight = flights[f]
             model = None if flight.policy is None else load_policy(flight.policy)[0].eval()
-            limits = {_key(flight.plans[k]): flight.limits_s[k] for k in ks}
-            fly(model, [flight.plans[k] for k in ks], case=flight.case, stop_in_los=flight.stop_in_los,
-                limit_s=lambda plan, limits=limits: limits[_key(plan)], envs_at_once=envs_at_once,
+            plans = [flight.plans[k] for k in ks]
+            fly(model, plans, case=flight.case, stop_in_los=flight.stop_in_los,
+                limit_s=limits_of(plans, [flight.limits_s[k] for k in ks]), envs_at_once=envs_at_once,
                 sample_seeds=None if flight.sample_seeds is None else [flight.sample_seeds[k] for k in ks],
                 progress=lambda q, row, f=f, ks=ks: conn.send(("row", f, ks[q], row)))
         conn.send(("done",))

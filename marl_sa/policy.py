@@ -375,19 +375,33 @@ class TransformerPolicy(ActorCritic):
         form of [x, 1], and applies gamma and beta; so W_kv LN(y) + b_kv = (G [x, 1]) / sigma(x) + k0, with
         G = W_kv diag(gamma) [C, c] [2d, 8] and k0 = W_kv beta + b_kv. Exact algebra; only rounding differs
         from `encode` (tests/test_policy.py holds the two together)."""
+        g, k0, quad = self._folded_weights()
+        x1 = torch.cat([intr, intr.new_ones(intr.shape[0], 1)], dim=1)  # [N, F + 1]
+        x1d = x1.double()
+        inv_sigma = ((x1d @ quad * x1d).sum(1) / self.cfg.d_model + self.intruder_norm.eps).rsqrt().to(intr.dtype)
+        return torch.addmm(k0, x1 * inv_sigma[:, None], g.T)
+
+    def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(G [2d, F + 1], k0 [2d], quad [F + 1, F + 1] float64) of `_folded_token_kv`, computed once per state
+        of the weights they come from: acting calls this every second, and the weights change only when an
+        optimiser step or a load writes them (which bumps their tensors' versions, the cache's key)."""
         d = self.cfg.d_model
         norm, layer = self.intruder_norm, self.encoder[0]
+        sources = (self.intruder_proj.weight, self.intruder_proj.bias, self.intruder_scale, norm.weight,
+                   norm.bias, layer.attn_in.weight, layer.attn_in.bias)
+        key = tuple((t.data_ptr(), t._version, t.device) for t in sources)
+        cached = getattr(self, "_folded_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
         w_p = self.intruder_proj.weight * self.intruder_scale  # [d, F]
         b_p = self.intruder_proj.bias
         centred = torch.cat([w_p - w_p.mean(0, keepdim=True), (b_p - b_p.mean())[:, None]], dim=1)  # [d, F + 1]
         w_kv, b_kv = layer.attn_in.weight[d:], layer.attn_in.bias[d:]
-        g = (w_kv * norm.weight) @ centred  # [2d, F + 1]
-        k0 = w_kv @ norm.bias + b_kv  # [2d]
-        x1 = torch.cat([intr, intr.new_ones(intr.shape[0], 1)], dim=1)  # [N, F + 1]
-        quad = centred.double().T @ centred.double()  # [F + 1, F + 1]: |C x + c|^2 = x1 quad x1
-        x1d = x1.double()
-        inv_sigma = ((x1d @ quad * x1d).sum(1) / d + norm.eps).rsqrt().to(intr.dtype)
-        return torch.addmm(k0, x1 * inv_sigma[:, None], g.T)
+        folded = ((w_kv * norm.weight) @ centred,  # G
+                  w_kv @ norm.bias + b_kv,  # k0
+                  centred.double().T @ centred.double())  # |C x + c|^2 = [x, 1] quad [x, 1]
+        self._folded_cache = (key, folded)
+        return folded
 
 
 class AttentionPolicy(ActorCritic):
@@ -457,10 +471,7 @@ def policy_actions(
     """Actions (int64 [B], 0 / 1 / 2) for numpy features, as the BlueSky plugin needs them: the most likely
     action when `deterministic`, else one drawn from the policy with `generator` (a CPU generator: the
     network runs on its own device, the draw on the CPU)."""
-    device = next(model.parameters()).device
-    ownship = torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device)
-    intruders = torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device)
-    mask = torch.as_tensor(np.asarray(mask_np, dtype=bool), device=device)
+    ownship, intruders, mask = _feature_tensors(model, ownship_np, intruders_np, mask_np)
     if ownship.ndim == 2 and ownship.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     with torch.inference_mode():
@@ -473,14 +484,19 @@ def policy_probabilities(model: ActorCritic, ownship_np: np.ndarray, intruders_n
                          mask_np: np.ndarray) -> np.ndarray:
     """The policy's action probabilities (float64 [B, n_actions]) for numpy features, on the CPU: for a caller
     that draws its own actions (one generator per episode, so that a draw does not depend on the batch)."""
-    device = next(model.parameters()).device
-    ownship = torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device)
+    ownship, intruders, mask = _feature_tensors(model, ownship_np, intruders_np, mask_np)
     if ownship.ndim == 2 and ownship.shape[0] == 0:
         return np.zeros((0, model.cfg.n_actions), dtype=np.float64)
-    intruders = torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device)
-    mask = torch.as_tensor(np.asarray(mask_np, dtype=bool), device=device)
     with torch.inference_mode():
         return torch.softmax(model.action_logits(ownship, intruders, mask).cpu().double(), dim=-1).numpy()
+
+
+def _feature_tensors(model: ActorCritic, ownship_np, intruders_np, mask_np) -> tuple[torch.Tensor, ...]:
+    """Numpy features as the tensors ``model`` takes, on its device."""
+    device = next(model.parameters()).device
+    return (torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device),
+            torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device),
+            torch.as_tensor(np.asarray(mask_np, dtype=bool), device=device))
 
 
 def resolve_device(name: str) -> torch.device:

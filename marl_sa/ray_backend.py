@@ -316,13 +316,13 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
 # -------------------------------------------------------------------------------- evaluation: fast backend
 
 
-def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seeds: list[int] | None,
-              limits: dict[tuple, float]) -> list[dict]:
+def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seeds: tuple[int, ...] | None,
+              limits_s: list[float]) -> list[dict]:
     """A Ray task's chunk of fast-backend episodes: ``evaluate_fast.fly`` over ``plans``, their metrics rows."""
-    from marl_sa.evaluate_fast import fly
+    from marl_sa.evaluate_fast import fly, limits_of
 
     return fly(model, plans, case=case, stop_in_los=stop_in_los, sample_seeds=sample_seeds,
-               limit_s=lambda plan: limits[(plan.case, plan.seed, plan.index)])
+               limit_s=limits_of(plans, limits_s))
 
 
 def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: int | None, workdir: Path,
@@ -346,10 +346,8 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
             model_ref = ray.put(model)
             for i in range(0, len(group), per_task):
                 chunk = group[i:i + per_task]
-                limits = {(s.case, s.seed, s.index): job["time_limit_s"] for _, s, job in chunk}
-                sample_seeds = None if chunk[0][2]["sample_seed"] is None else [j["sample_seed"] for _, _, j in chunk]
-                queue.append((chunk, (model_ref, [plan_of(s) for _, s, _ in chunk], case, stop, sample_seeds,
-                                      limits)))
+                queue.append((chunk, (model_ref, [plan_of(s) for _, s, _ in chunk], case, stop,
+                                      E.sample_seeds_of(chunk), [job["time_limit_s"] for _, _, job in chunk])))
         # No more tasks than CPUs in flight, so that a task's wall time is its own, not its wait in Ray's queue.
         in_flight: dict = {}  # ref -> (its episodes, when it was submitted)
         fast_rows: list[tuple[dict, tuple]] = []

@@ -299,3 +299,16 @@ def test_folded_action_logits_are_the_encoders_logits(signed, k_max):
     deep = model_of("transformer", layers=2)
     with torch.inference_mode():
         assert torch.equal(deep.action_logits(ownship, intruders, mask), deep(ownship, intruders, mask)[0])
+
+
+def test_folded_weights_follow_a_change_of_the_weights():
+    model = model_of("transformer", **SMALL)
+    ownship, intruders, mask = features([0, 2, 3], 3, seed=5)
+    with torch.inference_mode():
+        before = model.action_logits(ownship, intruders, mask)
+    with torch.no_grad():
+        model.encoder[0].attn_in.weight.mul_(1.5)  # in place, as an optimiser step or a load writes it
+        model.intruder_norm.weight.add_(0.2)
+    with torch.inference_mode():
+        after, reference = model.action_logits(ownship, intruders, mask), model(ownship, intruders, mask)[0]
+    assert not torch.allclose(after, before) and torch.allclose(after, reference, atol=1e-5, rtol=1e-5)
