@@ -20,8 +20,10 @@ import time
 import numpy as np
 import torch
 
-from marl_sa import airspace, evaluate_fast, policy
-from marl_sa.checkpoint import load_policy
+from marl_sa.core import airspace
+from marl_sa.evaluation import fast as evaluate_fast
+from marl_sa.rl import policy
+from marl_sa.rl.checkpoint import load_policy
 
 
 def capture(model, case: str, seed: int, episodes: int, envs: int, every: int) -> list[tuple]:

@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from marl_sa.evaluate_fast import crosscheck_mismatches
+from marl_sa.evaluation.fast import crosscheck_mismatches
 
 TARGET_S = 15 * 60  # 1000 case-(a) episodes
 TARGET_EPISODES = 1000

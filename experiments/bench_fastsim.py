@@ -26,18 +26,18 @@ import time
 
 import numpy as np
 
-from marl_sa import airspace
-from marl_sa.controller import ControllerConfig
-from marl_sa.env import EnvConfig
-from marl_sa.fastsim import FastVectorEnv
-from marl_sa.vector import VectorEnv
+from marl_sa.core import airspace
+from marl_sa.core.episode import EpisodeRules
+from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.envs.vector import VectorEnv
 
 PAPER_ENV_STEPS = 200 * 8 * 4096  # updates x environments x seconds per rollout
 
 
 def bench_config(case: str) -> EnvConfig:
     """The case's environment as training and evaluation fly it (case c with its early termination)."""
-    return EnvConfig(case=case, controller=ControllerConfig(
+    return EnvConfig(case=case, rules=EpisodeRules(
         remove_stopped_in_los=case in airspace.EARLY_TERMINATION_CASES))
 
 
@@ -88,7 +88,7 @@ def rollout_share(args, n_envs: int) -> dict:
     and the aircraft rows (transitions) per step."""
     import torch
 
-    from marl_sa import checkpoint, train
+    from marl_sa.rl import checkpoint, train
 
     torch.set_num_threads(1)
     model, _, _ = checkpoint.load_policy(args.policy)

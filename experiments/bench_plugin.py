@@ -31,9 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import advisor, geo, sim
-from marl_sa.controller import HOLD
-from marl_sa.units import NM_TO_M
+from marl_sa.adapter import sim
+from marl_sa.core import geo
+from marl_sa.core.episode import HOLD
+from marl_sa.core.units import NM_TO_M
+from marl_sa.deploy import advisor
 
 EXTERNAL = Path(os.environ.get("MARL_SA_EXTERNAL_SCENARIOS", "/work/shared/external-scenarios/bluesky"))
 DEMO = EXTERNAL / "0-demo-scenario.scn"
@@ -93,7 +95,7 @@ def bench_scene(s: sim.Simulation, host: advisor.Host, name: str, dt_s: float, r
     row["snapshot_s"] = median_s(sim.snapshot, repeats)
     host.advisor = HoldAll()
     row["extract_s"] = median_s(host.tick, repeats)
-    tick = host.controller.update(sim.snapshot(), route_remaining_m=sim.route_remaining_m)
+    tick = host.tracker.update(sim.snapshot(), route_remaining_m=sim.route_remaining_m)
     row["max_intruders"] = int(tick.intruders.shape[1])
     host.advisor = net
     for n in threads:
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from marl_sa.policy import PolicyConfig, make_policy
+    from marl_sa.rl.policy import PolicyConfig, make_policy
 
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="bench_plugin_")) / "bluesky"
     s = sim.Simulation(workdir)

@@ -21,9 +21,10 @@ import time
 import numpy as np
 import torch
 
-from marl_sa import train, vector
-from marl_sa.env import EnvConfig
-from marl_sa.policy import PolicyConfig, make_policy
+from marl_sa.envs import vector
+from marl_sa.envs.types import EnvConfig
+from marl_sa.rl import train
+from marl_sa.rl.policy import PolicyConfig, make_policy
 
 
 class _NoRollout:

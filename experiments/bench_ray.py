@@ -1,4 +1,4 @@
-"""Ray against the subprocess paths on one machine, in one run (marl_sa.ray_backend):
+"""Ray against the subprocess paths on one machine, in one run (marl_sa.evaluation.ray):
 
 * evaluation, episodes per second: ``python -m marl_sa.evaluate`` on the same files with the subprocess pool
   and with Ray's episode actors, the same number of workers;
@@ -27,17 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import evaluate as E
-from marl_sa.env import EnvConfig
-from marl_sa.fastsim import FastVectorEnv
+from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.envs.vector import VectorEnv
+from marl_sa.evaluation import evaluate as E
 from marl_sa.scenarios import write_set
-from marl_sa.vector import VectorEnv
 
 
 def evaluate_rate(files: list[str], out: Path, workers: int, time_limit_s: float, workdir: Path,
                   on_ray: bool) -> float:
     """Episodes per second of one evaluation of ``files`` (policy none) with the pool or with Ray."""
-    from marl_sa import ray_backend
+    from marl_sa.evaluation import ray as ray_backend
 
     argv = ["--policy", "none", "--scenarios", *files, "--out", str(out), "--workers", str(workers),
             "--time-limit", str(time_limit_s), "--no-tracks", "--bluesky-dir", str(workdir)]
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import ray
 
-    from marl_sa import ray_backend
+    from marl_sa.envs import ray as ray_backend
 
     tmp = Path(tempfile.mkdtemp(prefix="marl-sa-bench-ray-"))
     workdir = Path(args.bluesky_dir) if args.bluesky_dir else tmp / "bluesky"

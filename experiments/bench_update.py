@@ -1,4 +1,4 @@
-"""Time the PPO update phase: a naive implementation against `marl_sa.ppo.ppo_update`.
+"""Time the PPO update phase: a naive implementation against `marl_sa.rl.ppo.ppo_update`.
 
     .venv/bin/python experiments/bench_update.py [--transitions 60000] [--layers 1] [--epochs 4]
 
@@ -33,10 +33,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
-from marl_sa.policy import PolicyConfig, compile_encoder, make_policy
-from marl_sa.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_loss, ppo_update
-from marl_sa.units import R_NMAC_M, R_PZ_M
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
+from marl_sa.core.units import R_NMAC_M, R_PZ_M
+from marl_sa.rl.policy import PolicyConfig, compile_encoder, make_policy
+from marl_sa.rl.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_loss, ppo_update
 
 K_MAX = 19
 PAPER_TRANSITIONS = 140_000  # about 8 environments x 4096 s of every agent's transitions

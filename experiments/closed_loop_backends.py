@@ -2,7 +2,7 @@
 
     .venv/bin/python experiments/closed_loop_backends.py checkpoints/transformer-1/policy --episodes 3
 
-The validation tests of marl_sa.fastsim fly fixed advisory sequences. Here the policy chooses every
+The validation tests of marl_sa.envs.fastsim fly fixed advisory sequences. Here the policy chooses every
 advisory from what each side observes (greedy, as in evaluation), so any difference between the backends
 feeds back into the actions. For each training-sector episode (the plan the fast backend draws for its
 worker seed, flown by `SeparationEnv` on BlueSky with the same plan) it reports: the first second at which
@@ -22,10 +22,11 @@ import tempfile
 
 import numpy as np
 
-from marl_sa.checkpoint import CheckpointError, load_policy
-from marl_sa.env import EnvConfig, SeparationEnv
-from marl_sa.fastsim import FastVectorEnv
-from marl_sa.policy import policy_actions
+from marl_sa.envs.env import SeparationEnv
+from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.rl.checkpoint import CheckpointError, load_policy
+from marl_sa.rl.policy import policy_actions
 
 
 def fly_fast(model, seed: int, max_steps: int):

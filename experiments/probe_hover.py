@@ -18,13 +18,13 @@ import sys
 import numpy as np
 import torch
 
-from marl_sa import airspace
-from marl_sa.checkpoint import load_policy
-from marl_sa.env import EnvConfig
-from marl_sa.fastsim import EC35_VMAX_MPS, FastVectorEnv
-from marl_sa.metrics import HOVER_CAS_MPS
-from marl_sa.obs_spec import Intruder, Ownship
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core import airspace
+from marl_sa.core.metrics import HOVER_CAS_MPS
+from marl_sa.core.obs_spec import Intruder, Ownship
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
+from marl_sa.envs.fastsim import EC35_VMAX_MPS, FastVectorEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.rl.checkpoint import load_policy
 
 GAMMA = 0.99
 

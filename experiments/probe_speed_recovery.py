@@ -15,9 +15,9 @@ import argparse
 
 import torch
 
-from marl_sa.checkpoint import CheckpointError, load_policy
-from marl_sa.obs_spec import INTRUDER_DIM, Ownship
-from marl_sa.units import KT_TO_MPS
+from marl_sa.core.obs_spec import INTRUDER_DIM, Ownship
+from marl_sa.core.units import KT_TO_MPS
+from marl_sa.rl.checkpoint import CheckpointError, load_policy
 
 DESIRED_KT = (60, 90, 110)  # the training range's ends and middle-upper, 110 = cases a and b
 CAS_KT = (20, 40, 60, 80, 90, 100, 110, 120)

@@ -50,7 +50,8 @@ def make_env(env_config: dict):
     workdir; each env runner draws its own episodes (``worker_index``)."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
-    from marl_sa.env import EnvConfig, parallel_env
+    from marl_sa.envs.env import parallel_env
+    from marl_sa.envs.types import EnvConfig
 
     class SeparationRLlibEnv(ParallelPettingZooEnv):
         """RLlib's PettingZoo wrapper for agents that join and leave (this module's docstring, 1 to 3)."""

@@ -1,4 +1,4 @@
-"""Score policies on held-out episodes of a case in the fast backend (marl_sa.fastsim).
+"""Score policies on held-out episodes of a case in the fast backend (marl_sa.envs.fastsim).
 
     python experiments/score_fast.py RUN_OR_POLICY... [--case training] [--episodes 50] [--seed 0] [--sample]
         [--envs 16] [--out scores.csv]
@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from marl_sa import airspace
-from marl_sa.checkpoint import CheckpointError, load_policy
-from marl_sa.controller import ControllerConfig
-from marl_sa.env import EnvConfig
-from marl_sa.fastsim import FastVectorEnv
-from marl_sa.policy import policy_actions
+from marl_sa.core import airspace
+from marl_sa.core.episode import EpisodeRules
+from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.rl.checkpoint import CheckpointError, load_policy
+from marl_sa.rl.policy import policy_actions
 
 SUMMARY = ("speed_adherence", "nmacs", "los_time_s", "eta_share", "hover_share")
 
@@ -39,7 +39,7 @@ def policy_path(spec: str) -> Path:
 
 def fly(model, plans: list, n_envs: int, generator: torch.Generator | None, case: str = "training") -> list[dict]:
     """The metrics row of each plan's episode, in plan order: ``n_envs`` episodes at a time from the queue."""
-    config = EnvConfig(case=case, controller=ControllerConfig(
+    config = EnvConfig(case=case, rules=EpisodeRules(
         remove_stopped_in_los=case in airspace.EARLY_TERMINATION_CASES))
     env = FastVectorEnv(min(n_envs, len(plans)), 0, config, plans=plans)
     rows: dict[int, dict] = {}

@@ -8,7 +8,7 @@ removals, so every second simulates the same aircraft), with the environment's s
 - the single environment: ``SeparationEnv.step`` (PettingZoo dicts) and ``step_arrays`` (the vector
   workers' core), every agent holding its speed; ``step_arrays`` also in two processes side by side, with
   nothing exchanged: the ceiling of any two-worker vector env, which runs that step in each worker;
-- ``step_arrays`` with the controller's per-second work free (``Controller.update`` returns the tick of
+- ``step_arrays`` with the episode tracker's per-second work free (``EpisodeTracker.update`` returns the tick of
   the first second again, in no time), alone and two side by side: the bound that no faster metrics,
   reward and features (a compiled kernel included) can pass, since what is left is reading BlueSky's state,
   writing the advisories and the env's own bookkeeping;
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import airspace
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core import airspace
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 TARGET_SINGLE = 0.85  # single env steps/s against raw BlueSky in one process
 TARGET_TWO_WORKERS = 0.9  # per-env steps/s of 2 workers against 2 raw BlueSky processes side by side
@@ -74,8 +74,9 @@ def max_steps(n_aircraft: int) -> int:
 
 def _child(args) -> None:
     """A subprocess with one BlueSky: answers ``KIND STEPS`` lines on stdin with one JSON line each."""
-    from marl_sa.env import EnvConfig, SeparationEnv
-    from marl_sa.sim import SimSettings
+    from marl_sa.adapter.sim import SimSettings
+    from marl_sa.envs.env import SeparationEnv
+    from marl_sa.envs.types import EnvConfig
 
     plan = bench_plan(args.aircraft)
     plain = EnvConfig(plan=plan)
@@ -102,13 +103,13 @@ def _child(args) -> None:
     def free_controller(steps):
         # The traffic never changes (no conflicts, no removals, no spawns after 0 s), so the first tick is
         # what every later second would have produced, less its clock: the env runs its step around it.
-        controller = env.controller
-        first = controller.update(env._sim.snapshot(), with_reward=True)
-        controller.update = lambda *_, **__: first
+        tracker = env.tracker
+        first = tracker.update(env._sim.snapshot(), with_reward=True)
+        tracker.update = lambda *_, **__: first
         try:
             arrays(steps)
         finally:
-            del controller.update
+            del tracker.update
 
     runs = {"raw": raw, "raw_asas": raw, "step_arrays": arrays, "step": dicts, "free_controller": free_controller}
     print("READY", flush=True)
@@ -129,8 +130,9 @@ def _child(args) -> None:
 
 def _profile(env, steps: int) -> dict[str, float]:
     """Mean wall time per step (us) of each part of ``step_arrays``, by wrapping the parts in timers."""
-    from marl_sa import controller, features, metrics, sim
-    from marl_sa import env as env_module
+    from marl_sa.adapter import sim
+    from marl_sa.core import episode, features, metrics
+    from marl_sa.envs import env as env_module
 
     totals: dict[str, float] = {}
 
@@ -146,12 +148,12 @@ def _profile(env, steps: int) -> dict[str, float]:
     patches = [
         (sim.Simulation, "step", "BlueSky step"),
         (sim.Simulation, "snapshot", "snapshot"),
-        (controller.Controller, "update", "controller.update (all)"),
+        (episode.EpisodeTracker, "update", "controller.update (all)"),
         (metrics, "pairwise", "  pairwise geometry"),
-        (controller, "reward_of", "  reward"),
+        (episode, "reward_of", "  reward"),
         (metrics.EpisodeMetrics, "add_second", "  metrics"),
         (features, "observe_pairs", "  features"),
-        (controller.Controller, "cas_targets", "cas_targets"),
+        (episode.EpisodeTracker, "cas_targets", "cas_targets"),
         (env_module.sim, "set_cas_targets", "set_cas_targets"),
         (env_module.SeparationEnv, "step_arrays", "step_arrays (all)"),
     ]
@@ -223,8 +225,8 @@ def _vector_run(vec, steps: int) -> list[float]:
 
 
 def run_env_bench(args) -> dict:
-    from marl_sa.env import EnvConfig
-    from marl_sa.vector import VectorEnv
+    from marl_sa.envs.types import EnvConfig
+    from marl_sa.envs.vector import VectorEnv
 
     workdir = Path(args.workdir).resolve()
     t_start = time.perf_counter()
@@ -287,8 +289,8 @@ def report(res: dict) -> str:
         ("SeparationEnv.step (PettingZoo dicts)", "step", 1, "raw", f"{one} (target >= {TARGET_SINGLE})"),
         # Two single envs with no exchange between them: what any 2-worker layout could reach at best.
         ("SeparationEnv.step_arrays, 2 processes side by side", "env_side_by_side", 2, "side_by_side", pair),
-        # What is left with metrics, reward and features at zero cost: no faster controller gets past it.
-        ("step_arrays with the controller's work free (bound of any faster controller)", "free_controller", 1,
+        # What is left with metrics, reward and features at zero cost: no faster episode tracker gets past it.
+        ("step_arrays with the episode tracker's work free (bound of any faster controller)", "free_controller", 1,
          "raw", one),
         ("the same, 2 processes side by side", "free_side_by_side", 2, "side_by_side", pair),
         ("VectorEnv, 1 worker", "1", 1, "raw", one),

@@ -5,7 +5,7 @@
     marl-sa scenarios --case a --episodes 50 --out DIR  # python -m marl_sa.scenarios
     marl-sa plots curves RUN... --out curves.png        # python -m marl_sa.plots
     marl-sa verify experiments/results                  # python -m marl_sa.verify
-    marl-sa bluesky-workdir DIR                         # python -m marl_sa.sim --prepare-workdir DIR
+    marl-sa bluesky-workdir DIR                         # python -m marl_sa.adapter.sim --prepare-workdir DIR
     marl-sa demo                                        # python -m marl_sa.demo
 """
 
@@ -15,9 +15,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-TOOLS = {"train": "marl_sa.train", "evaluate": "marl_sa.evaluate", "scenarios": "marl_sa.scenarios",
-         "plots": "marl_sa.plots", "bluesky-workdir": "marl_sa.sim", "demo": "marl_sa.demo",
-         "checkpoint": "marl_sa.checkpoint", "verify": "marl_sa.verify"}
+TOOLS = {"train": "marl_sa.rl.train", "evaluate": "marl_sa.evaluation.evaluate", "scenarios": "marl_sa.scenarios",
+         "plots": "marl_sa.plots", "bluesky-workdir": "marl_sa.adapter.sim", "demo": "marl_sa.demo",
+         "checkpoint": "marl_sa.rl.checkpoint", "verify": "marl_sa.evaluation.verify"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -34,10 +34,10 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from marl_sa import airspace, geo  # noqa: E402
-from marl_sa.metrics import separation_masks  # noqa: E402
-from marl_sa.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
-from marl_sa.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
+from marl_sa.core import airspace, geo  # noqa: E402
+from marl_sa.core.metrics import separation_masks  # noqa: E402
+from marl_sa.core.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
 
 EXIT_OK, EXIT_USAGE = 0, 2
 EMA_ALPHA = 0.05  # the paper's smoothing of its training curves
@@ -188,7 +188,7 @@ class Separation:
 
 
 def separation(ep: Episode) -> Separation:
-    """LoS and NMAC by the metrics' own definition (marl_sa.metrics.separation_masks), each second."""
+    """LoS and NMAC by the metrics' own definition (marl_sa.core.metrics.separation_masks), each second."""
     los = np.zeros(len(ep.time_s), dtype=bool)
     nmac = np.zeros(len(ep.time_s), dtype=bool)
     best = None
@@ -446,16 +446,16 @@ def configuration(run_dir: Path) -> tuple[str, str]:
 
 def _ppo_defaults() -> dict:
     """The trainer's PPO defaults: a run's config.json records every field, and those it changed tell
-    configurations apart (imported here, not at the top: marl_sa.ppo needs torch, the episode pictures do not)."""
+    configurations apart (imported here, not at the top: marl_sa.rl.ppo needs torch, the episode pictures do not)."""
     from dataclasses import asdict
 
-    from marl_sa.ppo import PPOConfig
+    from marl_sa.rl.ppo import PPOConfig
 
     return asdict(PPOConfig())
 
 
 def _policy_defaults() -> dict:
-    from marl_sa.policy import PolicyConfig
+    from marl_sa.rl.policy import PolicyConfig
 
     return PolicyConfig().to_dict()
 

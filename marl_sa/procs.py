@@ -34,3 +34,10 @@ def die_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="marl-sa-lifeline", daemon=True).start()
+
+
+def clip(text: object, n: int = 120) -> str:
+    """``text`` on one line (its lines joined by " / "), cut to ``n`` characters: a failure as a row or message
+    tells it."""
+    text = " / ".join(s.strip() for s in str(text).splitlines() if s.strip())
+    return text if len(text) <= n else text[: n - 3] + "..."

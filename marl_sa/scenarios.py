@@ -13,7 +13,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from marl_sa.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
+from marl_sa.core.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
 
 EXIT_USAGE = 2
 # The paper scores 1000 episodes per case; 100 times that is more than any run needs (its size on disk:

@@ -6,15 +6,15 @@ aircraft past their last waypoint, past their expected arrival + 20 min, or in N
 metrics (NMACs, time in loss of separation, speed adherence). Type MARLSA for its subcommands.
 Separation is 3-D: a loss of separation is within 5 NM and less than 1000 ft vertically, an NMAC within
 500 ft and less than 100 ft vertically.
-The logic lives in the marl_sa package (marl_sa.advisor); this file only adapts it to BlueSky.
+The logic lives in the marl_sa package (marl_sa.deploy.advisor); this file only adapts it to BlueSky.
 """
 import bluesky as bs
 import numpy as np
 from bluesky import core, stack, traf
 from bluesky.stack import simstack
 
-from marl_sa import sim
-from marl_sa.advisor import NO_ACTION, Host
+from marl_sa.adapter import sim
+from marl_sa.deploy.advisor import NO_ACTION, Host
 
 instance = None
 

@@ -25,8 +25,9 @@ PRELUDE = r'''
 import json, sys, time
 import numpy as np
 ARGS = json.loads(sys.argv[1])
-from marl_sa import sim, advisor
-from marl_sa.controller import DECREASE, HOLD, INCREASE, ControllerConfig
+from marl_sa.adapter import sim
+from marl_sa.deploy import advisor
+from marl_sa.core.episode import DECREASE, HOLD, INCREASE, EpisodeRules
 SIM = sim.Simulation(ARGS["workdir"], plugins=ARGS["plugins"])
 BS = SIM.bs
 HOST = advisor.current_host()
@@ -61,7 +62,7 @@ def run_until(t_s):
 def start(dt_s=1.0, seed=0):
     """A fresh episode: BlueSky reset, DT, the clock running (stack commands apply at the next step),
     and MARLSA as loaded: advisories off, policy none, default settings."""
-    HOST.enabled, HOST.advisor, HOST.cfg = False, advisor.NoAdvisor(), ControllerConfig()
+    HOST.enabled, HOST.advisor, HOST.cfg = False, advisor.NoAdvisor(), EpisodeRules()
     SIM.reset(seed, sim.SimSettings(dt_s=dt_s))
     sim.take_messages()
 

@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_sa import airspace as A
-from marl_sa.geo import bearing_deg, latlon_to_enu
-from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M
+from marl_sa.core import airspace as A
+from marl_sa.core.geo import bearing_deg, latlon_to_enu
+from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 
 REPO = Path(__file__).resolve().parents[1]
 R_M = 30.0 * NM_TO_M

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_sa.checkpoint import (
+from marl_sa.rl.checkpoint import (
     CheckpointError,
     checkpoint_paths,
     export_policy,
@@ -18,8 +18,8 @@ from marl_sa.checkpoint import (
     save_policy,
     save_training_state,
 )
-from marl_sa.policy import KINDS, PolicyConfig, make_policy
-from marl_sa.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
+from marl_sa.rl.policy import KINDS, PolicyConfig, make_policy
+from marl_sa.rl.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
 
 SMALL = {"d_model": 32, "ffn": 64, "heads": 4, "attn_hidden": 48}
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from marl_sa import airspace, train
-from marl_sa.checkpoint import load_policy
-from marl_sa.policy import PolicyConfig, make_policy, policy_actions, resolve_device
+from marl_sa.core import airspace
+from marl_sa.rl import train
+from marl_sa.rl.checkpoint import load_policy
+from marl_sa.rl.policy import PolicyConfig, make_policy, policy_actions, resolve_device
 
 CUDA = torch.cuda.is_available()
 # What a run's numbers are, without its wall times.
@@ -139,7 +140,7 @@ def test_sampled_actions_are_the_networks_own_draws():
 
 
 def test_the_fast_evaluation_takes_a_device():
-    from marl_sa.evaluate_fast import fly
+    from marl_sa.evaluation.fast import fly
 
     torch.manual_seed(0)
     model = make_policy(PolicyConfig()).eval()

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from marl_sa import airspace
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core import airspace
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,8 +56,8 @@ def run_python(code: str, args: dict, timeout_s: float = 300.0) -> dict:
 # Everything the subprocess needs to build constructed plans: positions in NM from the sector centre.
 PLAN_HELPERS = r'''
 import numpy as np
-from marl_sa import airspace
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core import airspace
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 def flight(k, t_s, waypoints_nm, cas_kt):
     return airspace.Flight(airspace.callsign(k), float(t_s), np.array(waypoints_nm, float) * NM_TO_M,
@@ -69,8 +69,9 @@ def make_plan(*flights):
 
 ENV_SCRIPT = PLAN_HELPERS + r'''
 import hashlib, traceback, warnings
-from marl_sa.controller import DECREASE, HOLD, ControllerConfig
-from marl_sa.env import EnvConfig, SeparationEnv
+from marl_sa.core.episode import DECREASE, HOLD, EpisodeRules
+from marl_sa.envs.env import SeparationEnv
+from marl_sa.envs.types import EnvConfig
 
 WORKDIR = ARGS["workdir"]
 _envs = {}
@@ -136,7 +137,7 @@ def case_destination():
 
 def case_eta():
     # 3 NM at 100 kt is due after about 108 s; with a 30 s buffer, hovering gets it removed near 140 s.
-    env = make_env(controller=ControllerConfig(eta_buffer_s=30.0))
+    env = make_env(rules=EpisodeRules(eta_buffer_s=30.0))
     out = run(env, make_plan(flight(0, 0, [[0, 0], [3, 0]], 100)), lambda a, o, t: DECREASE, 400)
     return out
 
@@ -150,7 +151,7 @@ def case_truncation():
 def case_spawn_clearance():
     # AC000 hovers near the entry; AC001, planned 60 s behind it on the same route, waits until AC000 is
     # removed (ETA: 10 NM at 100 kt + 60 s = about 420 s) instead of spawning on top of it.
-    env = make_env(controller=ControllerConfig(eta_buffer_s=60.0))
+    env = make_env(rules=EpisodeRules(eta_buffer_s=60.0))
     plan = make_plan(flight(0, 0, [[0, 0], [10, 0]], 100), flight(1, 60, [[0, 0], [10, 0]], 100))
     policy = lambda a, o, t: DECREASE if a == "AC000" else HOLD
     return run(env, plan, policy, 700, stop=lambda env: "AC001" in env.agents)
@@ -221,7 +222,7 @@ def case_api():
                       flight(2, 5, [[0, 5], [0, 8]], 80), flight(3, 250, [[5, 5], [7, 5]], 110))
     runs = {}
     for name, config, seed in (
-        ("small_plan", EnvConfig(plan=small, controller=ControllerConfig(eta_buffer_s=60.0)), 0),
+        ("small_plan", EnvConfig(plan=small, rules=EpisodeRules(eta_buffer_s=60.0)), 0),
         ("training_truncated", EnvConfig(max_episode_s=200.0), 3),
     ):
         for other in _envs.values():
@@ -237,7 +238,7 @@ def case_api():
     return runs
 
 def case_render():
-    from marl_sa.env import parallel_env
+    from marl_sa.envs.env import parallel_env
     for env in _envs.values():  # one BlueSky: the other envs of this process step aside
         env.close()
     plan = make_plan(flight(0, 0, [[-3, 0], [3, 0]], 100), flight(1, 0, [[0, -3], [0, 3]], 100))
@@ -439,7 +440,7 @@ def test_constructed_plans_use_possible_callsigns():
 
 
 def test_config_is_checked_where_it_is_made():
-    from marl_sa.env import EnvConfig
+    from marl_sa.envs.types import EnvConfig
 
     with pytest.raises(ValueError, match="unknown case"):
         EnvConfig(case="d")

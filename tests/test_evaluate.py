@@ -4,7 +4,7 @@ One module-scoped batch (``batch``) evaluates ``none`` and ``mvp`` on hand-built
 head-on (an NMAC), two crossing at right angles 3 NM off (LoS only), two merging onto one route at the
 same time (a conflict MVP acts on), and broken files. The metrics are checked against counts computed
 here from the geometry; everything else (summary, resume, CLI) reuses what that batch wrote.
-Geometry sits on the equator, where BlueSky's kinematics and marl_sa.geo agree to metres.
+Geometry sits on the equator, where BlueSky's kinematics and marl_sa.core.geo agree to metres.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa import evaluate as E
-from marl_sa.geo import enu_to_latlon
-from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M, R_NMAC_M, R_PZ_M
+from marl_sa.core.geo import enu_to_latlon
+from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M, R_NMAC_M, R_PZ_M
+from marl_sa.evaluation import evaluate as E
+from marl_sa.procs import clip
 
 from .conftest import REPO
 
@@ -250,7 +251,7 @@ def test_repeats_are_dropped_in_one_pass():
     assert not problems
     kept, refused, notes = E.drop_repeats(commands)
     assert [c.text for c in kept] == [c.text for c in commands[:4]]
-    assert refused == [f"line 5: {E._clip(block[0][12:], 60)!r} creates D1 again at the time of line 1: BlueSky "
+    assert refused == [f"line 5: {clip(block[0][12:], 60)!r} creates D1 again at the time of line 1: BlueSky "
                        "refuses it (already exists) (19998 more such lines)"]
     assert notes[0].startswith("line 6: 'ADDWPT D1 ") and notes[0].endswith("(59996 more such lines)")
     # A callsign created again after a DEL, or later, is a new aircraft: BlueSky takes it.
@@ -286,7 +287,8 @@ def test_tracks_are_written_per_policy(batch):
 
 
 def recompute_summary(rows: list[dict]) -> dict:
-    """The table from episodes.csv, independently of marl_sa.evaluate: {(case, bin, policy, metric): (mean, std)}."""
+    """The table from episodes.csv, independently of marl_sa.evaluation.evaluate:
+    {(case, bin, policy, metric): (mean, std)}."""
     def bin_of(case, density):
         edges = (3, 6) if case == "c" else (5, 10)
         labels = ("<=3", "4-6", "7+") if case == "c" else ("<=5", "6-10", "11+")
@@ -412,7 +414,7 @@ def test_missing_checkpoint_fails_fast_with_one_line(tmp_path):
 
 PARENT_CHECK = r'''
 import contextlib, io, json, sys, time
-from marl_sa import evaluate as E
+from marl_sa.evaluation import evaluate as E
 args = json.loads(sys.argv[1])
 E.check_policy_files(E.resolve_policies(["none", args["good"]]))
 said = {}
@@ -453,8 +455,8 @@ def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, b
     """--cases generates files into OUT/scenarios; a route-less aircraft runs to --time-limit; a trained-format
     checkpoint advises through the plugin; one the plugin cannot load, though its files pass the parent's
     checks, is reported, with no rows, while the other policies run."""
-    from marl_sa import checkpoint
-    from marl_sa.policy import PolicyConfig, make_policy
+    from marl_sa.rl import checkpoint
+    from marl_sa.rl.policy import PolicyConfig, make_policy
 
     cfg = PolicyConfig(layers=1, d_model=32, heads=4, ffn=64)
     run = tmp_path / "transformer-1-s0"
@@ -522,7 +524,7 @@ def test_parse_scn_reads_as_bluesky_does():
 
 
 def test_generated_files_know_their_origin_and_time_limit(tmp_path):
-    from marl_sa import airspace
+    from marl_sa.core import airspace
 
     plan = airspace.plan_episode("a", 0, 3)
     path = tmp_path / airspace.scn_filename("a", 0, 3)
@@ -892,8 +894,8 @@ def test_the_fast_backend_refuses_what_it_cannot_fly(tmp_path, capsys):
 def test_device_reaches_the_fast_backend_and_bluesky_refuses_cuda(tmp_path, monkeypatch, capsys):
     import torch
 
-    from marl_sa import evaluate_fast
-    from marl_sa.policy import DEVICES
+    from marl_sa.evaluation import fast as evaluate_fast
+    from marl_sa.rl.policy import DEVICES
 
     assert E.DEVICES == DEVICES
     flown = []

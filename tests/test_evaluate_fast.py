@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import airspace
-from marl_sa.checkpoint import load_policy
-from marl_sa.evaluate_fast import Flight, draw_actions, fly, fly_parallel
+from marl_sa.core import airspace
+from marl_sa.evaluation.fast import Flight, draw_actions, fly, fly_parallel
+from marl_sa.rl.checkpoint import load_policy
 
 REPO = Path(__file__).resolve().parents[1]
 POLICY = str(REPO / "checkpoints" / "transformer-1" / "policy")

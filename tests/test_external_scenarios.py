@@ -24,7 +24,7 @@ SIM_S = 600.0
 
 REPLAY = r'''
 import torch
-from marl_sa.policy import PolicyConfig, make_policy
+from marl_sa.rl.policy import PolicyConfig, make_policy
 torch.manual_seed(0)
 net = advisor.NetworkAdvisor(make_policy(PolicyConfig()), "random-transformer", deterministic=False)
 results = {}

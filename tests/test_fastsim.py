@@ -1,4 +1,4 @@
-"""The batched backend, marl_sa.fastsim: against BlueSky, against the shared controller, and alone.
+"""The batched backend, marl_sa.envs.fastsim: against BlueSky, against the shared controller, and alone.
 
 Against BlueSky (slow): the same plan and the same advisories fly in `SeparationEnv` on BlueSky (in a
 subprocess of its own, conftest's ``run_python``) and in `FastVectorEnv`; every step's positions, CAS, headings,
@@ -9,7 +9,7 @@ constructed case (c) turns (a 175 deg reversal, a waypoint passed in the first s
 EC35 flown through large speed-target changes. The bounds asserted, and why they are enough, are at
 ``POS_TOL_M`` and below; what was measured is printed (``pytest -s``).
 
-Against the shared controller (fast): ``FastVectorEnv(reference=True)`` runs `Controller.update` per
+Against the shared controller (fast): ``FastVectorEnv(reference=True)`` runs `EpisodeTracker.update` per
 environment and second, as env.py does; the batched default must give the same bits for every output, on the
 training sector and on a plan queue of every case side by side.
 
@@ -29,12 +29,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa import airspace, fastsim, metrics
-from marl_sa.controller import DECREASE, HOLD, INCREASE, ControllerConfig
-from marl_sa.env import EnvConfig
-from marl_sa.fastsim import FastVectorEnv
-from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M
-from marl_sa.vector import Batch, WorkerError
+from marl_sa.core import airspace, metrics
+from marl_sa.core.episode import DECREASE, HOLD, INCREASE, EpisodeRules
+from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M
+from marl_sa.envs import fastsim
+from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.types import Batch, EnvConfig, WorkerError
 from tests.conftest import run_python
 
 CAUSES = ("nmac", "destination", "eta", "stopped_in_los")
@@ -126,21 +126,22 @@ ARGS = json.loads(sys.argv[1])
 _RESULT = {}
 def emit(**values):
     _RESULT.update(values)
-from marl_sa.controller import ControllerConfig
-from marl_sa.env import EnvConfig, SeparationEnv
-from marl_sa import airspace
+from marl_sa.core.episode import EpisodeRules
+from marl_sa.envs.env import SeparationEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.core import airspace
 ''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
-config = EnvConfig(case=ARGS["case"], controller=ControllerConfig(**ARGS["controller"]))
+config = EnvConfig(case=ARGS["case"], rules=EpisodeRules(**ARGS["controller"]))
 table = np.load(ARGS["table"])
 env = SeparationEnv(config, seed=ARGS["worker_seed"], workdir=ARGS["workdir"])
 rec = Recorder()
-update = env.controller.update
+update = env.tracker.update
 def logged(snap, **kw):
     tick = update(snap, **kw)
     for cs, cause in tick.removed.items():
         rec.removal(tick.time_s, cs, cause)
     return tick
-env.controller.update = logged
+env.tracker.update = logged
 plan = plan_from_json(ARGS["plan"]) if ARGS["plan"] else None
 t_wall = time.perf_counter()
 env.reset(seed=ARGS["worker_seed"], options={"plan": plan} if plan else None)
@@ -165,7 +166,7 @@ print("RESULT " + json.dumps(_RESULT, default=float))
 
 def fly_fast(worker_seed_of, seed, controller, plan, table, max_steps, case="training"):
     """The fast side of FLY_ENV: FastVectorEnv(1, seed), whose worker seed is the BlueSky env's."""
-    env = FastVectorEnv(1, seed, EnvConfig(case=case, controller=ControllerConfig(**controller)))
+    env = FastVectorEnv(1, seed, EnvConfig(case=case, rules=EpisodeRules(**controller)))
     assert env.seeds[0] == worker_seed_of
     rec = Recorder()
     batch = env.reset(plans=[plan] if plan is not None else None)
@@ -376,11 +377,11 @@ def test_constructed_events_fly_as_in_bluesky(bluesky_workdir, tmp_path):
 # The evaluation's BlueSky path: the plan's commands fed to the stack at their times, the MARLSA plugin advising
 # (a table of advisories, or a policy loaded with MARLSA POLICY), until every command is issued and the sky is empty.
 REPLAY = r'''
-from marl_sa import airspace
+from marl_sa.core import airspace
 ''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
 plan = plan_from_json(ARGS["plan"])
 start()
-HOST.cfg = ControllerConfig(**ARGS["controller"])
+HOST.cfg = EpisodeRules(**ARGS["controller"])
 if ARGS["policy"]:
     said = command("MARLSA POLICY " + ARGS["policy"])
     assert "keeping policy" not in said, said
@@ -397,7 +398,7 @@ else:
 HOST.enabled = True
 HOST.reset()
 rec = Recorder()
-update = HOST.controller.update
+update = HOST.tracker.update
 def logged(snap, **kw):
     tick = update(snap, **kw)
     for cs, cause in tick.removed.items():
@@ -405,7 +406,7 @@ def logged(snap, **kw):
     if tick.callsigns:
         rec.features(tick.callsigns, tick.ownship, tick.intruders, tick.mask)
     return tick
-HOST.controller.update = logged
+HOST.tracker.update = logged
 cmds = [(f.spawn_time_s, c) for f in plan.flights for c in airspace.flight_commands(plan, f)]
 i, t_wall = 0, time.perf_counter()
 while True:
@@ -419,13 +420,13 @@ while True:
     if i == len(cmds) and snap.n == 0:
         break
 np.savez(ARGS["out"] + "/bluesky.npz", **rec.arrays())
-emit(episode=HOST.controller.summary(), wall_s=time.perf_counter() - t_wall)
+emit(episode=HOST.tracker.summary(), wall_s=time.perf_counter() - t_wall)
 '''
 
 
 def replay_fast(plan, controller, table=None, policy=None):
     """The fast side of REPLAY: FastVectorEnv(plugin_replay=True) with the same advisories."""
-    env = FastVectorEnv(1, 0, EnvConfig(case=plan.case, controller=ControllerConfig(**controller)), plans=[plan],
+    env = FastVectorEnv(1, 0, EnvConfig(case=plan.case, rules=EpisodeRules(**controller)), plans=[plan],
                         plugin_replay=True)
     model = checkpoint_policy(policy) if policy else None
     rec = Recorder()
@@ -435,7 +436,7 @@ def replay_fast(plan, controller, table=None, policy=None):
         if len(batch.callsigns):
             rec.features(batch.callsigns, batch.ownship, batch.intruders, batch.mask)
         if model is not None:
-            from marl_sa.policy import policy_actions
+            from marl_sa.rl.policy import policy_actions
             actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask, deterministic=True)
         else:
             actions = table[[int(cs[2:]) for cs in batch.callsigns], int(env.time_s[0])]
@@ -449,7 +450,7 @@ def replay_fast(plan, controller, table=None, policy=None):
 
 
 def checkpoint_policy(path):
-    from marl_sa.checkpoint import load_policy
+    from marl_sa.rl.checkpoint import load_policy
 
     return load_policy(path)[0].eval()
 
@@ -514,11 +515,11 @@ def test_ec35_speed_response_matches_bluesky(run_bluesky):
     a = np.radians(30.0)
     wps = np.array([[-r, 0.0], [r, 0.0]]) @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
     flown = run_bluesky(r'''
-from marl_sa import geo
+from marl_sa.core import geo
 wps = np.array(ARGS["wps"])
 lat, lon = geo.enu_to_latlon(wps[:, 0], wps[:, 1], 0.0, 0.0)
 SIM.reset(0, sim.SimSettings(dt_s=1.0))
-from marl_sa import airspace
+from marl_sa.core import airspace
 flight = airspace.Flight("AC000", 0.0, wps, 100 * KT)
 sim.stack(*airspace.flight_commands(airspace.EpisodePlan("training", 0, 0, (wps,), (flight,)), flight))
 schedule = {int(k): v for k, v in ARGS["schedule"].items()}
@@ -599,8 +600,8 @@ def run_random(env: FastVectorEnv, n_steps: int, p_decrease: float = 1 / 3, plan
 @pytest.mark.parametrize("name, config, n_steps, p_decrease", [
     ("default", EnvConfig(), 1500, 1 / 3),
     ("time limit", EnvConfig(max_episode_s=300.0), 1200, 1 / 3),
-    ("deadline", EnvConfig(controller=ControllerConfig(eta_buffer_s=-900.0)), 1500, 0.45),
-    ("stop in LoS", EnvConfig(controller=ControllerConfig(remove_stopped_in_los=True)), 1500, 0.45),
+    ("deadline", EnvConfig(rules=EpisodeRules(eta_buffer_s=-900.0)), 1500, 0.45),
+    ("stop in LoS", EnvConfig(rules=EpisodeRules(remove_stopped_in_los=True)), 1500, 0.45),
 ])
 def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease):
     fast = run_random(FastVectorEnv(3, 7, config), n_steps, p_decrease)
@@ -626,7 +627,7 @@ def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease
 
 
 def test_batched_tick_is_the_shared_controller_on_constructed_events():
-    config = EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0))
+    config = EnvConfig(rules=EpisodeRules(eta_buffer_s=60.0))
     table = crossing_table()
 
     def run(reference):
@@ -684,9 +685,9 @@ def run_queue(env: FastVectorEnv, n_steps: int, p_decrease: float = 0.4, seed: i
 @pytest.mark.parametrize("plugin_replay", [False, True])
 def test_batched_routes_are_the_shared_controller(plugin_replay):
     """Cases a, b, c and the training sector in one FastVectorEnv (a plan queue): the batched path gives the
-    shared Controller's bits, every removal rule firing, fly-by turns on and off the merge point; as env.py
+    shared EpisodeTracker's bits, every removal rule firing, fly-by turns on and off the merge point; as env.py
     runs it, and as the plugin does (its local view, desired CAS and spawns)."""
-    config = EnvConfig(case="a", controller=ControllerConfig(remove_stopped_in_los=True, eta_buffer_s=0.0))
+    config = EnvConfig(case="a", rules=EpisodeRules(remove_stopped_in_los=True, eta_buffer_s=0.0))
     env = FastVectorEnv(3, 7, config, plans=mixed_queue(), plugin_replay=plugin_replay)
     fast = run_queue(env, 1200)
     ref = run_queue(FastVectorEnv(3, 7, config, plans=mixed_queue(), reference=True, plugin_replay=plugin_replay),
@@ -708,7 +709,7 @@ def test_batched_routes_are_the_shared_controller(plugin_replay):
 def test_constructed_turns_as_bluesky_flew_them():
     """turns_plan() with turns_table(): each second waypoint becomes active, and each aircraft leaves, in the
     second it did in BlueSky 1.1.1 (test_constructed_turns_fly_as_in_bluesky)."""
-    env = FastVectorEnv(1, 0, EnvConfig(case="c", controller=ControllerConfig(**TURNS_CONTROLLER)))
+    env = FastVectorEnv(1, 0, EnvConfig(case="c", rules=EpisodeRules(**TURNS_CONTROLLER)))
     table = turns_table()
     batch = env.reset(plans=[turns_plan()])
     switch, removals = {}, {}
@@ -766,7 +767,7 @@ def test_plugin_replay_sees_what_the_plugin_sees():
     """plugin_replay=True: the features and separation events are computed on the plugin's local view
     (advisor.local_view about the first tick's aircraft, bit for bit), and a flight is created at its time even
     where an aircraft hovers at its entry (a .scn replay has no spawn clearance)."""
-    from marl_sa import advisor
+    from marl_sa.deploy import advisor
 
     env = FastVectorEnv(1, 0, EnvConfig(case="c"), plans=[scaled(airspace.plan_episode("c", 0, 3), 0.3)],
                         plugin_replay=True)
@@ -785,7 +786,7 @@ def test_plugin_replay_sees_what_the_plugin_sees():
     assert seen > 300
     spawned = {}
     for plugin_replay in (False, True):
-        env = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0)),
+        env = FastVectorEnv(1, 0, EnvConfig(rules=EpisodeRules(eta_buffer_s=60.0)),
                             plugin_replay=plugin_replay)
         batch, table, first = env.reset(plans=[crossing_plan()]), crossing_table(), {}
         while True:
@@ -935,7 +936,7 @@ def test_unflyable_plans_and_other_settings_are_refused():
         with pytest.raises(ValueError, match="flight AC000"):  # at its turn in the queue
             for _ in range(100):
                 batch = queued.step(np.full(len(batch.callsigns), HOLD)).batch
-    from marl_sa.sim import SimSettings
+    from marl_sa.adapter.sim import SimSettings
     with pytest.raises(ValueError, match="resolution"):
         FastVectorEnv(1, 0, EnvConfig(settings=SimSettings(reso="MVP")))
     with pytest.raises(ValueError, match="steps 1 s"):
@@ -1031,7 +1032,7 @@ def fly(env, plan, policy, max_steps=20000):
 
 
 def test_each_removal_rule():
-    env = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0)))
+    env = FastVectorEnv(1, 0, EnvConfig(rules=EpisodeRules(eta_buffer_s=60.0)))
     # Destination: 20 NM at 100 kt on HOLD: LNAV goes off in the step after the waypoint is passed.
     removals, spawn, step = fly(env, one_route_plan((0.5, [[0, 0], [20, 0]], 100)), lambda cs, t: HOLD)
     (_, cs, cause, t), = removals
@@ -1071,14 +1072,14 @@ def test_no_advisory_keeps_the_selected_speed():
 def test_case_c_early_termination_removes_aircraft_stopped_in_los_only_when_on():
     # Head-on, 5.5 NM apart, both slowing to a hover: they stop about 4.7 NM apart, in LoS and short of NMAC.
     plan = one_route_plan((0.0, [[-2.75, 0], [10, 0]], 100), (0.0, [[2.75, 0], [-10, 0]], 100))
-    on = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(remove_stopped_in_los=True, eta_buffer_s=60.0)))
+    on = FastVectorEnv(1, 0, EnvConfig(rules=EpisodeRules(remove_stopped_in_los=True, eta_buffer_s=60.0)))
     removals, _, step = fly(on, plan, lambda cs, t: DECREASE)
     assert sorted((c, cause) for _, c, cause, _ in removals) == [("AC000", "stopped_in_los"),
                                                                  ("AC001", "stopped_in_los")]
     assert removals[0][3] == removals[1][3] and step.episodes[0]["removed_stopped_in_los"] == 2
     assert step.episodes[0]["nmacs"] == 0 and step.episodes[0]["los_time_s"] > 0.0
     # Off (the default): they hover in LoS until their deadline.
-    off = FastVectorEnv(1, 0, EnvConfig(controller=ControllerConfig(eta_buffer_s=60.0)))
+    off = FastVectorEnv(1, 0, EnvConfig(rules=EpisodeRules(eta_buffer_s=60.0)))
     removals, _, step = fly(off, plan, lambda cs, t: DECREASE)
     assert {cause for _, _, cause, _ in removals} == {"eta"} and step.episodes[0]["removed_stopped_in_los"] == 0
 

@@ -5,9 +5,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from marl_sa.features import observe, observe_within
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder
-from marl_sa.units import R_NMAC_M, R_PZ_M
+from marl_sa.core.features import observe, observe_within
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder
+from marl_sa.core.units import R_NMAC_M, R_PZ_M
 
 
 def _vel(heading_deg, speed_mps):

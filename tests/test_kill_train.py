@@ -24,7 +24,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from marl_sa.checkpoint import load_policy, read_training_state
+from marl_sa.rl.checkpoint import load_policy, read_training_state
 
 REPO = Path(__file__).resolve().parent.parent
 TINY = ("--backend", "fast", "--envs", "1", "--horizon", "8", "--threads", "1", "--seed", "7")
@@ -32,8 +32,9 @@ TINY = ("--backend", "fast", "--envs", "1", "--horizon", "8", "--threads", "1", 
 ZYGOTE = r'''
 import builtins, io, json, os, signal, sys, time, traceback
 import torch._dynamo, torch.utils.tensorboard, tqdm  # imported by train() on its way: here once, for every child
-from marl_sa import fastsim, train
-from marl_sa.vector import WorkerError
+from marl_sa.envs import fastsim
+from marl_sa.rl import train
+from marl_sa.envs.types import WorkerError
 
 
 OPS = {"open": (io, "open"), "os.open": (os, "open"), "replace": (os, "replace"), "rename": (os, "rename"),

@@ -5,8 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from marl_sa import fastsim
-from marl_sa.metrics import (
+from marl_sa.core.metrics import (
     ADHERENCE_MARGIN_MPS,
     ADHERENCE_TOL_MPS,
     EpisodeMetrics,
@@ -15,7 +14,8 @@ from marl_sa.metrics import (
     adherent_strict,
     separation_masks,
 )
-from marl_sa.units import FT_TO_M, H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa.core.units import FT_TO_M, H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa.envs import fastsim
 
 
 def test_adherence_tolerance_is_ten_knots():

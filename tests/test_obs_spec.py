@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from marl_sa import features, obs_spec, policy_file
-from marl_sa.obs_spec import (
+from marl_sa.core import features, obs_spec
+from marl_sa.core.obs_spec import (
     DISTANCE,
     INTRUDER_DIM,
     INTRUDER_NAMES,
@@ -20,8 +20,9 @@ from marl_sa.obs_spec import (
     Intruder,
     Ownship,
 )
-from marl_sa.policy import KINDS, PolicyConfig, make_policy
-from marl_sa.units import KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa.core.units import KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa.rl import policy_file
+from marl_sa.rl.policy import KINDS, PolicyConfig, make_policy
 
 
 def test_names_order_and_widths():

@@ -5,11 +5,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_sa import features, metrics
-from marl_sa.controller import Controller, ControllerConfig
-from marl_sa.reward import DEFAULT_REWARD_CONFIG, reward, time_to_los_s
-from marl_sa.sim import Snapshot
-from marl_sa.units import NM_TO_M
+from marl_sa.core import features, metrics
+from marl_sa.core.episode import EpisodeRules, EpisodeTracker
+from marl_sa.core.reward import DEFAULT_REWARD_CONFIG, reward, time_to_los_s
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import NM_TO_M
 
 
 def _scene(seed: int, n: int, spread_m: float, layered: bool):
@@ -199,7 +199,7 @@ def _snapshot(t_s: float, callsigns, pos, vel, alt, lnav, active_wp, n_wp) -> Sn
 def test_controller_ticks_match_the_plain_calls(seed, n, max_vertical_m):
     """Second by second, with arrivals, ETA and NMAC removals and the cached per-aircraft rows."""
     rng = np.random.default_rng(seed)
-    ctl = Controller(ControllerConfig(max_vertical_m=max_vertical_m))
+    ctl = EpisodeTracker(EpisodeRules(max_vertical_m=max_vertical_m))
     ref = metrics.EpisodeMetrics()
     callsigns = [f"AC{k}" for k in range(n)]
     pos, vel = rng.uniform(-20000.0, 20000.0, (n, 2)), rng.uniform(-60.0, 60.0, (n, 2))

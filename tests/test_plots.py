@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from marl_sa import plots
-from marl_sa.geo import enu_to_latlon
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core.geo import enu_to_latlon
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -142,7 +142,7 @@ def test_ema_and_configurations(tmp_path):
     # config.json holds every PPO field, and those left at their defaults say nothing.
     from dataclasses import asdict
 
-    from marl_sa.ppo import PPOConfig
+    from marl_sa.rl.ppo import PPOConfig
 
     ppo = asdict(PPOConfig())
     (a / "config.json").write_text(json.dumps(dict(cfg, ppo=ppo, lookahead_s=120.0)))

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from marl_sa import advisor
-from marl_sa.units import KT_TO_MPS, NM_TO_M, R_PZ_M
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M
+from marl_sa.deploy import advisor
 
 from .conftest import REPO, run_sections
 
@@ -205,7 +206,7 @@ emit(rel_m=(snap.pos_m[j] - snap.pos_m[i]).tolist(), gs_mps=[float(np.hypot(*sna
 los_s = []
 while BS.sim.simt < 600:
     step()
-    if HOST.controller.metrics.as_row()["los_time_s"] > len(los_s):
+    if HOST.tracker.metrics.as_row()["los_time_s"] > len(los_s):
         los_s.append(BS.sim.simt)
 command("MARLSA LOG OFF")
 emit(metrics_reply=command(f"MARLSA METRICS {ARGS['out']}/metrics.csv"), first_los_s=los_s[:1])
@@ -251,8 +252,8 @@ def test_metrics_match_a_hand_count_and_the_log_has_every_aircraft_every_second(
 
 BAD_INPUT = r'''
 import torch
-from marl_sa import checkpoint
-from marl_sa.policy import PolicyConfig, make_policy
+from marl_sa.rl import checkpoint
+from marl_sa.rl.policy import PolicyConfig, make_policy
 out = ARGS["out"]
 cfg1, cfg2 = PolicyConfig(), PolicyConfig(layers=2)
 checkpoint.save_policy(f"{out}/good", make_policy(cfg1), cfg1)
@@ -281,7 +282,7 @@ for line in ("MARLSA FROBNICATE", "MARLSA DESIRED", "MARLSA DESIRED A1", "MARLSA
     replies[line] = command(line)
     step(3)
     replies[line + " @"] = [BS.sim.simt - t0, len(BS.traf.id)]
-emit(replies=replies, desired_a1=HOST.controller.desired("A1") / KT, policy=HOST.advisor.name)
+emit(replies=replies, desired_a1=HOST.tracker.desired("A1") / KT, policy=HOST.advisor.name)
 step(60)
 emit(after=sim.take_messages(), ticks=HOST.ticks, warnings=sorted(HOST.warnings), ntraf=len(BS.traf.id))
 '''
@@ -444,7 +445,7 @@ def _bluesky_command() -> list[str]:
 def test_headless_server_runs_a_scenario_with_marlsa_and_is_stopped(tmp_path, bluesky_workdir):
     workdir = tmp_path / "headless"
     recv, send = _free_ports(2)
-    prep = subprocess.run([sys.executable, "-m", "marl_sa.sim", "--prepare-workdir", str(workdir),
+    prep = subprocess.run([sys.executable, "-m", "marl_sa.adapter.sim", "--prepare-workdir", str(workdir),
                            "--ports", str(recv), str(send)], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert prep.returncode == 0, prep.stderr
     assert "bluesky --headless --workdir" in prep.stdout
@@ -518,14 +519,14 @@ def test_arguments_are_split_as_bluesky_splits_them():
 def _snapshot_at(lat_deg, lon_deg, heading_deg, speed_mps=100.0):
     import numpy as np
 
-    from marl_sa import geo, sim
+    from marl_sa.core import geo
 
     n = len(lat_deg)
     lat0, lon0 = float(np.mean(lat_deg)), float(np.mean(lon_deg))
     east, north = geo.latlon_to_enu(lat_deg, lon_deg, lat0, lon0)
     h = np.radians(heading_deg)
     z, one = np.zeros(n), np.ones(n)
-    return sim.Snapshot(0.0, tuple(f"A{k}" for k in range(n)), ("EC35",) * n, lat_deg, lon_deg,
+    return Snapshot(0.0, tuple(f"A{k}" for k in range(n)), ("EC35",) * n, lat_deg, lon_deg,
                         np.stack([east, north], 1), z, speed_mps * np.stack([np.sin(h), np.cos(h)], 1), heading_deg,
                         one, one, z, one, z.astype(bool), z.astype(int), z.astype(int), (), (), lat0, lon0)
 
@@ -533,7 +534,7 @@ def _snapshot_at(lat_deg, lon_deg, heading_deg, speed_mps=100.0):
 def test_local_view_keeps_distances_and_headings_true_over_a_continent():
     import numpy as np
 
-    from marl_sa.units import EARTH_RADIUS_M
+    from marl_sa.core.units import EARTH_RADIUS_M
 
     rng = np.random.default_rng(1)
     lat, lon = 51.0 + rng.uniform(-6, 6, 150), 5.0 + rng.uniform(-6, 6, 150)
@@ -564,7 +565,7 @@ def test_sampled_advisories_are_seeded_draws_and_greedy_ones_the_argmax():
     import numpy as np
     import torch
 
-    from marl_sa.policy import PolicyConfig, make_policy
+    from marl_sa.rl.policy import PolicyConfig, make_policy
 
     torch.manual_seed(0)
     cfg = PolicyConfig(layers=1, d_model=32, heads=4, ffn=64)

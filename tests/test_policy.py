@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
-from marl_sa.policy import KINDS, PolicyConfig, compile_encoder, make_policy, policy_actions
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
+from marl_sa.rl.policy import KINDS, PolicyConfig, compile_encoder, make_policy, policy_actions
 
 SMALL = {"d_model": 32, "ffn": 64, "heads": 4, "attn_hidden": 48}
 

@@ -1,4 +1,4 @@
-"""marl_sa.policy_file: a checkpoint checked without torch says what the loader would say, and its table of
+"""marl_sa.rl.policy_file: a checkpoint checked without torch says what the loader would say, and its table of
 shapes is the network's."""
 
 import itertools
@@ -9,10 +9,10 @@ import sys
 import pytest
 import torch
 
-from marl_sa import policy_file
-from marl_sa.checkpoint import CheckpointError, checkpoint_paths, load_policy, save_policy, save_training_state
-from marl_sa.policy import KINDS, PolicyConfig, make_policy
-from marl_sa.ppo import PPOConfig, make_optimizer
+from marl_sa.rl import policy_file
+from marl_sa.rl.checkpoint import CheckpointError, checkpoint_paths, load_policy, save_policy, save_training_state
+from marl_sa.rl.policy import KINDS, PolicyConfig, make_policy
+from marl_sa.rl.ppo import PPOConfig, make_optimizer
 
 from .conftest import REPO
 
@@ -129,6 +129,6 @@ def test_the_layout_of_the_tensors_is_checked_as_safetensors_does(tmp_path):
 
 
 def test_the_module_needs_no_torch():
-    code = "import sys, marl_sa.policy_file, marl_sa.evaluate; print('torch' in sys.modules)"
+    code = "import sys, marl_sa.rl.policy_file, marl_sa.evaluation.evaluate; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.stdout.strip() == "False", out.stderr

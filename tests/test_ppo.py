@@ -9,9 +9,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_sa import obs_spec
-from marl_sa.policy import PolicyConfig, make_policy
-from marl_sa.ppo import (
+from marl_sa.core import obs_spec
+from marl_sa.rl.policy import PolicyConfig, make_policy
+from marl_sa.rl.ppo import (
     NonFiniteLossError,
     PPOConfig,
     RolloutBatch,

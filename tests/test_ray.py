@@ -1,6 +1,7 @@
-"""marl_sa.ray_backend on a local Ray that this module starts (2 CPUs): evaluation rows equal to the subprocess
-pool's on the same files, and resumed the same way; rollout batches equal to the vector envs' for the same
-seed; a killed actor or a crashing or hanging episode; and ``ray.shutdown()`` leaving no process behind.
+"""marl_sa.evaluation.ray and marl_sa.envs.ray on a local Ray that this module starts (2 CPUs): evaluation rows
+equal to the subprocess pool's on the same files, and resumed the same way; rollout batches equal to the vector
+envs' for the same seed; a killed actor or a crashing or hanging episode; and ``ray.shutdown()`` leaving no
+process behind.
 
 The evaluation tests route ``evaluate.evaluate`` through the Ray functions by replacing ``run_batch`` and
 ``_run_fast`` with them (the wiring of ``--ray``), so that what is compared is the whole command's output.
@@ -23,16 +24,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa import evaluate as E
-from marl_sa.env import EnvConfig
-from marl_sa.vector import WorkerError
+from marl_sa.envs.types import EnvConfig, WorkerError
+from marl_sa.evaluation import evaluate as E
 
 from .conftest import REPO
 from .test_evaluate import SCENARIOS, cli_args, crash_and_hang_batch, flight
 from .test_procs import alive
 
 ray = pytest.importorskip("ray")
-R = pytest.importorskip("marl_sa.ray_backend")
+R = pytest.importorskip("marl_sa.evaluation.ray")
+V = pytest.importorskip("marl_sa.envs.ray")
 
 MAX_EPISODE_S = 150.0  # short episodes: every environment truncates and resets within the steps compared
 NO_COMPARE = ("wall_s",)  # wall time is the one column two runs of the same episode differ in
@@ -124,7 +125,8 @@ def quiet_evaluate(args) -> tuple[int, str]:
 
 
 def test_the_library_imports_no_ray():
-    code = ("import sys\nimport marl_sa.evaluate, marl_sa.train, marl_sa.ray_backend\n"
+    code = ("import sys\n"
+            "import marl_sa.evaluation.evaluate, marl_sa.rl.train, marl_sa.evaluation.ray, marl_sa.envs.ray\n"
             "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -217,17 +219,17 @@ def test_a_crashing_or_hanging_episode_is_a_failed_row_and_the_rest_go_on(local_
 
 
 def test_fast_rollouts_on_ray_equal_the_fast_backends(local_ray):
-    from marl_sa.fastsim import FastVectorEnv
+    from marl_sa.envs.fastsim import FastVectorEnv
 
     config = EnvConfig(max_episode_s=MAX_EPISODE_S)
     # Three shards of 2, 2 and 1 environments against one FastVectorEnv of 5.
-    with FastVectorEnv(5, 7, config) as here, R.RayVectorEnv(5, 7, config, backend="fast", envs_per_actor=2) as vec:
+    with FastVectorEnv(5, 7, config) as here, V.RayVectorEnv(5, 7, config, backend="fast", envs_per_actor=2) as vec:
         assert len(vec.pids) == 3
         assert assert_same_steps(here, vec, 2 * int(MAX_EPISODE_S)) >= 5
 
 
 def test_train_with_the_ray_flag_gives_the_metrics_and_weights_of_a_run_without(local_ray, tmp_path, capsys):
-    from marl_sa import train
+    from marl_sa.rl import train
 
     timing = ("env_steps_per_s", "rollout_s", "update_s")
     runs = {}
@@ -244,16 +246,16 @@ def test_train_with_the_ray_flag_gives_the_metrics_and_weights_of_a_run_without(
 
 @pytest.mark.slow
 def test_bluesky_rollouts_on_ray_equal_the_vector_envs(local_ray, bluesky_workdir):
-    from marl_sa.vector import VectorEnv
+    from marl_sa.envs.vector import VectorEnv
 
     config = EnvConfig(max_episode_s=60.0)
     with VectorEnv(2, 11, config, workdir=bluesky_workdir) as here, \
-            R.RayVectorEnv(2, 11, config, workdir=bluesky_workdir) as vec:
+            V.RayVectorEnv(2, 11, config, workdir=bluesky_workdir) as vec:
         assert assert_same_steps(here, vec, 130) >= 2
 
 
 def test_a_killed_actor_is_a_worker_error_within_10_s(local_ray):
-    vec = R.RayVectorEnv(2, 3, EnvConfig(max_episode_s=MAX_EPISODE_S), backend="fast", envs_per_actor=1)
+    vec = V.RayVectorEnv(2, 3, EnvConfig(max_episode_s=MAX_EPISODE_S), backend="fast", envs_per_actor=1)
     try:
         batch = vec.reset()
         batch = vec.step(np.ones(len(batch.callsigns), np.int64)).batch
@@ -343,8 +345,8 @@ def test_connected_without_an_address_starts_a_local_ray_of_every_core_and_stops
 
     previous = signal.signal(signal.SIGTERM, mine)
     try:
-        with R.connected(None):
-            assert R.cluster_cpus() == len(os.sched_getaffinity(0))
+        with V.connected(None):
+            assert V.cluster_cpus() == len(os.sched_getaffinity(0))
             assert signal.getsignal(signal.SIGTERM) is mine  # not Ray's
             started = ray_processes()
     finally:

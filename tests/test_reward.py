@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_sa.reward import RewardConfig, reward, time_to_los_s
-from marl_sa.units import H_NMAC_M, H_PZ_M, R_NMAC_M, R_PZ_M
+from marl_sa.core.reward import RewardConfig, reward, time_to_los_s
+from marl_sa.core.units import H_NMAC_M, H_PZ_M, R_NMAC_M, R_PZ_M
 
 V_MAX_MPS = 70.0
 

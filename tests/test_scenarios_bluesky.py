@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa import airspace as A
-from marl_sa.geo import latlon_to_enu
-from marl_sa.units import KT_TO_MPS
+from marl_sa.core import airspace as A
+from marl_sa.core.geo import latlon_to_enu
+from marl_sa.core.units import KT_TO_MPS
 
 REPO = Path(__file__).resolve().parents[1]
 

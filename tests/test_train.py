@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from marl_sa.checkpoint import load_policy, read_training_state
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
-from marl_sa.ppo import PPOConfig
-from marl_sa.train import Rollout
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.rl.checkpoint import load_policy, read_training_state
+from marl_sa.rl.ppo import PPOConfig
+from marl_sa.rl.train import Rollout
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -114,7 +114,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_writes_the_last_updates_p
 
 
 def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp_path):
-    from marl_sa.checkpoint import load_policy
+    from marl_sa.rl.checkpoint import load_policy
 
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_sa.train", "--backend", "fast", "--envs", "1", "--horizon", "24",
@@ -146,8 +146,8 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
 
 
 def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
-    from marl_sa.checkpoint import load_policy, save_policy
-    from marl_sa.policy import PolicyConfig, make_policy
+    from marl_sa.rl.checkpoint import load_policy, save_policy
+    from marl_sa.rl.policy import PolicyConfig, make_policy
 
     torch.manual_seed(4)
     source = make_policy(PolicyConfig())
@@ -170,11 +170,11 @@ def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
 
 
 def test_reward_weights_reach_the_training_environments():
-    from marl_sa.train import Args, make_vector_env
+    from marl_sa.rl.train import Args, make_vector_env
 
     vec = make_vector_env(Args(backend="fast", envs=1, alpha_v=2.0, alpha_conflict=0.5, alpha_los=0.25), seed=0)
     try:
-        got = vec.config.controller.reward
+        got = vec.config.rules.reward
         assert (got.alpha_v, got.alpha_conflict, got.alpha_los, got.nmac_penalty) == (2.0, 0.5, 0.25, 100.0)
     finally:
         vec.close()
@@ -203,7 +203,7 @@ def test_bad_arguments_exit_2(tmp_path):
     (["--updates", "10000000"], "--updates must be at most 1000000"),
 ])
 def test_flags_out_of_their_range_are_refused_in_one_line(argv, said, capsys):
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     with pytest.raises(SystemExit) as exc:
         parse_args(["--backend", "fast", *argv])
@@ -212,7 +212,7 @@ def test_flags_out_of_their_range_are_refused_in_one_line(argv, said, capsys):
 
 
 def test_help_states_the_ranges(capsys):
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     with pytest.raises(SystemExit):
         parse_args(["--help"])
@@ -223,7 +223,7 @@ def test_help_states_the_ranges(capsys):
 
 
 def test_a_run_that_cannot_fit_in_memory_is_refused_before_it_starts(monkeypatch, capsys):
-    from marl_sa import train
+    from marl_sa.rl import train
 
     assert train.available_memory_bytes() > 0
     with pytest.raises(SystemExit) as exc:  # within every flag's range, but terabytes of rollout
@@ -240,7 +240,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_it_starts(monkeypatch
 def _step(keys, terminated, truncated, values, rewards, final=None):
     n = len(keys)
 
-    class B:  # the parts of vector.Batch that Rollout.add reads
+    class B:  # the parts of types.Batch that Rollout.add reads
         ownship = np.zeros((n, OWNSHIP_DIM), np.float32)
         intruders = np.zeros((n, 0, INTRUDER_DIM), np.float32)
         mask = np.zeros((n, 0), bool)
@@ -285,9 +285,9 @@ def test_rollout_refuses_an_agent_that_vanishes():
 
 def test_checkpoint_written_by_trainer_gives_the_plugins_actions(tmp_path):
     """The plugin acts greedily through policy_actions on a checkpoint; the trainer's model, argmax."""
-    from marl_sa.advisor import NetworkAdvisor
-    from marl_sa.checkpoint import save_policy
-    from marl_sa.policy import PolicyConfig, make_policy
+    from marl_sa.deploy.advisor import NetworkAdvisor
+    from marl_sa.rl.checkpoint import save_policy
+    from marl_sa.rl.policy import PolicyConfig, make_policy
 
     torch.manual_seed(0)
     cfg = PolicyConfig()
@@ -322,7 +322,7 @@ def test_checkpoint_written_by_trainer_gives_the_plugins_actions(tmp_path):
     (["--norm-adv", "flase"], "not a boolean"),
 ])
 def test_bad_arguments_are_refused_before_anything_starts(argv, said, capsys):
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     with pytest.raises(SystemExit) as exc:
         parse_args(argv)
@@ -330,7 +330,7 @@ def test_bad_arguments_are_refused_before_anything_starts(argv, said, capsys):
 
 
 def test_booleans_and_zero_coefficients_parse():
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     args = parse_args(["--norm-adv", "false", "--clip-vloss", "On", "--lr", "0", "--ent-coef", "0"])
     assert args.ppo.norm_adv is False and args.ppo.clip_vloss is True and args.ppo.lr == 0.0
@@ -361,7 +361,7 @@ def test_a_run_is_not_overwritten_by_a_fresh_start_or_resumed_with_other_argumen
     assert [int(r["update"]) for r in _rows(out / "metrics.csv")] == [1, 2]
     cfg = json.loads((out / "config.json").read_text())
     assert (cfg["backend"], cfg["seed"], cfg["threads"]) == ("fast", 5, 2)
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     assert parse_args(["--out", str(out), "--resume"]).updates == 2  # the run's length, not the default 200
     (tmp_path / "afile").write_text("")
@@ -389,7 +389,7 @@ def test_a_runs_own_config_json_trains_the_same_run(tmp_path):
 
 
 def test_config_values_lie_under_flags_and_network_widths_are_settable(tmp_path):
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"ppo": {"lr": 0.01, "num_minibatches": 128}, "alpha_los": 2,
@@ -413,7 +413,7 @@ def test_config_values_lie_under_flags_and_network_widths_are_settable(tmp_path)
     ([1, 2], "a config is an object"),
 ])
 def test_a_bad_config_is_refused_with_what_is_wrong(tmp_path, content, said, capsys):
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps(content))
@@ -437,7 +437,7 @@ def test_value_norm_and_lr_schedule_reach_the_run_and_survive_a_resume(tmp_path)
     res = _train(out, "--backend", "fast", "--updates", "1", "--value-norm", "true", "--lr-schedule", "linear",
                  "--lr", "0.001")
     assert res.returncode == 0, res.stderr[-3000:]
-    from marl_sa import checkpoint
+    from marl_sa.rl import checkpoint
 
     state = checkpoint.read_training_state(out / "checkpoint_last")[1]
     assert state["value_norm"]["weight"] > 0.0  # the statistics of update 1 are kept for the resume
@@ -451,7 +451,7 @@ def test_value_norm_and_lr_schedule_reach_the_run_and_survive_a_resume(tmp_path)
 
 
 def test_every_shipped_config_is_a_valid_config_file():
-    from marl_sa.train import parse_args
+    from marl_sa.rl.train import parse_args
 
     configs = sorted((REPO / "experiments" / "configs").rglob("*.json"))
     assert any(p.name == "recipe.json" for p in configs)

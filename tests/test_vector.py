@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa.env import EnvConfig
-from marl_sa.vector import VectorEnv, WorkerError
+from marl_sa.envs.types import EnvConfig, WorkerError
+from marl_sa.envs.vector import VectorEnv
 from tests.test_env import PRELUDE, REPO, collect, start_python
 
 N_STEPS = 240
@@ -38,7 +38,8 @@ def rule_actions(callsigns, t: int) -> np.ndarray:
 
 SINGLE_SCRIPT = r'''
 import numpy as np
-from marl_sa.env import EnvConfig, SeparationEnv
+from marl_sa.envs.env import SeparationEnv
+from marl_sa.envs.types import EnvConfig
 
 def rule(cs, t):
     return (int(cs[2:]) + t) % 3
@@ -279,7 +280,7 @@ def test_worker_failure_is_reported_with_its_traceback(tmp_path):
 
 PARENT_SCRIPT = r'''
 import os, time
-from marl_sa.vector import VectorEnv
+from marl_sa.envs.vector import VectorEnv
 if __name__ == "__main__":
     vec = VectorEnv(2, seed=1, workdir=ARGS["workdir"])
     vec.reset()
@@ -362,9 +363,11 @@ def test_idle_workers_block_after_their_spin(workdir):
 IN_PROCESS_SCRIPT = r'''
 import multiprocessing as mp
 import numpy as np
-from marl_sa.env import EnvConfig, SeparationEnv
-from marl_sa.sim import BlueSkyError
-from marl_sa.vector import VectorEnv, WorkerError
+from marl_sa.envs.env import SeparationEnv
+from marl_sa.envs.types import EnvConfig
+from marl_sa.adapter.sim import BlueSkyError
+from marl_sa.envs.vector import VectorEnv
+from marl_sa.envs.types import WorkerError
 
 def rule(callsigns, t):
     return np.array([(int(cs[2:]) + t) % 3 for cs in callsigns], dtype=np.int64)
@@ -416,7 +419,7 @@ if __name__ == "__main__":
     except WorkerError as exc:
         refused_after = str(exc)
     again.close()
-    from marl_sa import sim
+    from marl_sa.adapter import sim
     sim.Simulation(ARGS["workdir"], plugins=())  # shared from now on, as an evaluation worker's is
     after_shared = refused(lambda: VectorEnv(2, seed=1, config=config, workdir=ARGS["workdir"], in_process=True))
     np.savez(ARGS["out"], **arrays)

@@ -1,4 +1,5 @@
-"""marl_sa.verify: rows of an evaluation folder flown again must come out the same, and a changed row is named."""
+"""marl_sa.evaluation.verify: rows of an evaluation folder flown again must come out the same, and a changed row is
+named."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa import evaluate as ev
-from marl_sa import verify
+from marl_sa.evaluation import evaluate as ev
+from marl_sa.evaluation import verify
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,8 +21,8 @@ from .conftest import REPO
 pytestmark = pytest.mark.slow
 
 EPISODE = """
-import marl_sa, marl_sa.sim as sim
-from marl_sa.env import SeparationEnv
+import marl_sa, marl_sa.adapter.sim as sim
+from marl_sa.envs.env import SeparationEnv
 assert marl_sa.__file__.startswith({target!r}), marl_sa.__file__
 env = SeparationEnv()
 obs, info = env.reset(seed=0)

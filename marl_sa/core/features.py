@@ -3,7 +3,7 @@
 Everything is SI: positions in m as (east, north), velocities in m/s, speeds (CAS) in m/s, headings in
 BlueSky's compass degrees (0 = north, clockwise). Scaling for the network is the policy's job, not ours.
 
-The columns are `marl_sa.obs_spec`'s, in its order: ownship [cas, cas - desired], the deviation signed (the
+The columns are `marl_sa.core.obs_spec`'s, in its order: ownship [cas, cas - desired], the deviation signed (the
 paper's network takes its absolute value); intruder, for ownship i and intruder j,
     [d - r_nmac, d - r_pz, sin(theta), cos(theta), los, v_radial, v_tangential]
 with d the horizontal distance, theta the bearing of j relative to i's heading (dead ahead cos = 1, on
@@ -21,10 +21,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.geo import compass_to_math_rad
-from marl_sa.metrics import PairGeometry, as_xy
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
-from marl_sa.units import R_NMAC_M, R_PZ_M
+from marl_sa.core.geo import compass_to_math_rad
+from marl_sa.core.metrics import PairGeometry, as_xy
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder, Ownship
+from marl_sa.core.units import R_NMAC_M, R_PZ_M
 
 
 def _two_rows(first: int, second: int) -> slice:
@@ -83,7 +83,7 @@ def _ownship_features(cas: np.ndarray, desired: np.ndarray, dtype: type = np.flo
 
 def ownship_columns(cas_mps: np.ndarray, deviation_mps: np.ndarray, dtype: type = np.float32) -> np.ndarray:
     """The ownship columns (N, OWNSHIP_DIM) [cas, cas - desired] from cas_mps and deviation_mps = cas - desired
-    (N,), m/s (a caller that has the deviation already: the controller)."""
+    (N,), m/s (a caller that has the deviation already: the episode tracker)."""
     # The deviation keeps its sign: the paper's network sees only |cas - desired| (the policy folds it,
     # `PolicyConfig.signed_speed_deviation`), but with the absolute value alone a policy at 95 kt 15 kt off
     # cannot tell a desired 80 kt from 110 kt, so the observation carries the information and the
@@ -288,7 +288,7 @@ def observe_pairs(
 ) -> IntruderBatch:
     """`observe_within` for a caller that holds the snapshot's geometry (`metrics.pairwise`, with
     velocities), the headings (N,) as float64 compass deg and the ownship columns (N, OWNSHIP_DIM) float32 (the
-    controller, which computes cas - desired once for reward, metrics and features). The same values,
+    episode tracker, which computes cas - desired once for reward, metrics and features). The same values,
     without re-checking the inputs."""
     n = pairs.n
     candidates, pair_flat, rows, cols = _screen(pairs.d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders,

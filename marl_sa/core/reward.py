@@ -5,7 +5,7 @@
                                   - alpha_los * clip((r_pz - min d) / (r_pz - r_nmac), 0, 1)
     else:                         +alpha_v * clip(1 - |cas - desired| / (v_max - v_min), 0, 1)
 
-The LoS and NMAC masks come from `marl_sa.metrics.separation_masks`, so training rewards and evaluation
+The LoS and NMAC masks come from `marl_sa.core.metrics.separation_masks`, so training rewards and evaluation
 metrics count the same events.
 """
 
@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.metrics import PairGeometry, as_xy, pairwise, separation_masks
-from marl_sa.units import H_NMAC_M, H_PZ_M, R_NMAC_M, R_PZ_M
+from marl_sa.core.metrics import PairGeometry, as_xy, pairwise, separation_masks
+from marl_sa.core.units import H_NMAC_M, H_PZ_M, R_NMAC_M, R_PZ_M
 
 
 @dataclass(frozen=True)
@@ -170,7 +170,7 @@ def reward(
 
 def reward_of(pairs: PairGeometry, speed_deviation_mps: np.ndarray, span_mps, cfg: RewardConfig, alt_m,
               los: np.ndarray, nmac: np.ndarray, any_los: bool | None = None) -> RewardOutput:
-    """`reward` from what a caller already holds for the snapshot (the controller, which shares it with the
+    """`reward` from what a caller already holds for the snapshot (the episode tracker, which shares it with the
     metrics): its geometry ``pairs``, |cas - desired| (N,) m/s, v_max - v_min (scalar or (N,)) m/s, alt_m
     as given to ``pairs`` (or None), the `separation_masks` of cfg's radii and, when known, whether any pair
     is in LoS. Inputs are not checked again."""

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 
 CRITIC_GRADS = ("shared", "separate_clip", "detach")
 LR_SCHEDULES = ("constant", "linear")

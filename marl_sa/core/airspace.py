@@ -72,8 +72,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marl_sa.geo import bearing_deg, enu_to_latlon
-from marl_sa.units import FT_TO_M, KT_TO_MPS, NM_TO_M
+from marl_sa.core.geo import bearing_deg, enu_to_latlon
+from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 
 GENERATOR_VERSION = 1  # bump whenever the same (case, seed, index) would give a different plan
 CASES = ("training", "a", "b", "c")
@@ -83,7 +83,7 @@ SECTOR_RADIUS_M = 30.0 * NM_TO_M
 # urban/regional air mobility, low enough that TAS is within 2.5 % of CAS (so route times computed from CAS
 # are close), and well clear of the ground for BlueSky's performance model.
 ALT_M = 1500.0 * FT_TO_M
-# The cases evaluated with the paper's early termination of aircraft stopped in LoS (ControllerConfig.
+# The cases evaluated with the paper's early termination of aircraft stopped in LoS (EpisodeRules.
 # remove_stopped_in_los): case (c), whose random intermediate waypoints can make an episode infeasible
 # without hovering.
 EARLY_TERMINATION_CASES = ("c",)

@@ -2,7 +2,7 @@
 optionally the first of them in this process (``in_process``), which has BlueSky to itself meanwhile.
 
 The parent sees one batch for the policy per step: every agent of every environment as one row of padded
-tensors (ownship ``[B, OWNSHIP_DIM]``, intruders ``[B, K, INTRUDER_DIM]``, mask ``[B, K]``; marl_sa.obs_spec),
+tensors (ownship ``[B, OWNSHIP_DIM]``, intruders ``[B, K, INTRUDER_DIM]``, mask ``[B, K]``; marl_sa.core.obs_spec),
 with the environment, episode and callsign of each row. A finished environment is reset at once inside its
 process, so every step is one simulated second of every environment. Seeds per environment derive from one
 seed in the parent.
@@ -20,12 +20,11 @@ import select
 import signal
 import time
 import traceback
-from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.env import EnvConfig
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.envs.types import Batch, EnvConfig, VecStep, WorkerError
 from marl_sa.procs import die_with_parent
 
 POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
@@ -37,35 +36,6 @@ POLL_S = 0.25  # how often the parent checks that a silent worker is still alive
 # is left over for it (fewer workers than cores): where the workers fill the cores, as in training, its
 # polling took their time and was measured slower (experiments/bench_polling.py measures the workers').
 SPIN_S = 0.005
-
-
-class WorkerError(RuntimeError):
-    """A worker died or failed; the message names it and says why."""
-
-
-class Batch(NamedTuple):
-    ownship: np.ndarray  # [B, OWNSHIP_DIM] float32 (marl_sa.obs_spec's columns)
-    intruders: np.ndarray  # [B, K, INTRUDER_DIM] float32
-    mask: np.ndarray  # [B, K] bool, True = real intruder
-    env_index: np.ndarray  # [B] int64
-    episode: np.ndarray  # [B] int64, episode counter of that environment
-    callsigns: list[str]  # [B]
-
-    @property
-    def n_intruders(self) -> np.ndarray:
-        return self.mask.sum(axis=1)
-
-
-class VecStep(NamedTuple):
-    rewards: np.ndarray  # [B_prev], for the rows of the batch that acted
-    terminated: np.ndarray  # [B_prev] bool
-    truncated: np.ndarray  # [B_prev] bool
-    batch: Batch  # the rows that act next
-    episodes: list[dict]  # metrics of the episodes that ended in this step (with "env" and "episode")
-    # The last observation of every truncated row, to bootstrap from: one row per True in ``truncated``,
-    # in the same order, with the env, episode and callsign it had in the previous batch (VectorEnv always
-    # gives a Batch, with no rows in most steps).
-    final: Batch | None = None
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -137,7 +107,7 @@ def _worker(conn, config: EnvConfig, seed: int, workdir, spin_s: float = SPIN_S,
     if parent_pid is not None:
         die_with_parent(parent_pid)
     # Imported here: the parent needs no BlueSky, each child has its own.
-    from marl_sa.env import SeparationEnv
+    from marl_sa.envs.env import SeparationEnv
 
     try:
         server = _Server(SeparationEnv(config, seed=seed, workdir=workdir), seed)
@@ -199,7 +169,7 @@ class VectorEnv:
             self._pollers[k] = select.poll()
             self._pollers[k].register(parent.fileno(), select.POLLIN)  # POLLHUP and POLLERR come unasked
         if in_process:  # after the workers' start, so that the BlueSky starts overlap
-            from marl_sa.env import SeparationEnv
+            from marl_sa.envs.env import SeparationEnv
 
             try:
                 env = SeparationEnv(self.config, seed=self.seeds[0], workdir=workdir,
@@ -212,7 +182,7 @@ class VectorEnv:
     def _init_lockstep(self, n_envs: int, seed: int, config: EnvConfig | None, step_timeout_s: float) -> None:
         """The state that reset() and step() keep, whatever carries the commands to the environments: a
         subclass that replaces the transport (`_send`, `_recv`, `close`, `pids`) calls this instead of
-        ``__init__`` (marl_sa.ray_backend.RayVectorEnv)."""
+        ``__init__`` (marl_sa.envs.ray.RayVectorEnv)."""
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.n_envs = n_envs

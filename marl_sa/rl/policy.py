@@ -11,7 +11,7 @@ Two architectures behind one interface (`ActorCritic`):
   encoders, one ownship-query additive attention over the intruder encodings giving a context vector,
   `[ownship encoding, context]` through dense layers to the same two heads.
 
-Inputs, for a batch of B agents padded to K intruders (K may be 0), in `marl_sa.obs_spec`'s columns:
+Inputs, for a batch of B agents padded to K intruders (K may be 0), in `marl_sa.core.obs_spec`'s columns:
     ownship    [B, OWNSHIP_DIM]      float32  [cas_mps, (cas - desired)_mps]; the paper's network sees
                                               |cas - desired| (the default), `signed_speed_deviation` keeps the sign
     intruders  [B, K, INTRUDER_DIM]  float32  [d - r_nmac (m), d - r_pz (m), sin, cos, los, v_radial,
@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from marl_sa.obs_spec import (
+from marl_sa.core.obs_spec import (
     DIST_SCALE_M,
     INTRUDER_DIM,
     INTRUDER_SCALES,

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.units import H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
+from marl_sa.core.units import H_NMAC_M, H_PZ_M, KT_TO_MPS, R_NMAC_M, R_PZ_M
 
 ADHERENCE_TOL_MPS = 10.0 * KT_TO_MPS  # |cas - desired| within 10 kt counts as adhering to the desired speed
 # Policies hold exactly 10 kt off their desired CAS (two 5 kt advisory steps), so a bare `<=` on the boundary is
@@ -24,7 +24,7 @@ ADHERENCE_MARGIN_MPS = 1e-3
 HOVER_CAS_MPS = 5.0 * KT_TO_MPS  # below 5 kt CAS an aircraft counts as hovering (one advisory step from 0)
 
 # Causes of removal that every row reports, 0 when none happened, so tables of runs line up.
-# "stopped_in_los": case (c)'s early termination (ControllerConfig.remove_stopped_in_los).
+# "stopped_in_los": case (c)'s early termination (EpisodeRules.remove_stopped_in_los).
 STANDARD_REMOVAL_CAUSES = ("destination", "eta", "nmac", "stopped_in_los")
 
 
@@ -410,7 +410,7 @@ class EpisodeMetrics:
     def add_second(self, callsigns: Sequence[str], pairs: PairGeometry, alt_m, speed_deviation_mps: np.ndarray,
                    cas_mps: np.ndarray, dt_s: float = 1.0) -> StepEvents:
         """`update` for a caller that already holds the snapshot's geometry and |cas - desired| (N,) in m/s
-        (the controller, which shares them with the reward): the same sums, without re-checking the
+        (the episode tracker, which shares them with the reward): the same sums, without re-checking the
         inputs. ``pairs`` is `pairwise` of the snapshot, alt_m as given to it (or None)."""
         los, nmac = pairs.separation_masks(self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m, alt_m)
         return self._add(callsigns, los, nmac, speed_deviation_mps, cas_mps, dt_s, pairs)

@@ -1,6 +1,6 @@
-"""``python -m marl_sa.evaluate --backend fast``: the files of `marl_sa.scenarios` flown by `marl_sa.fastsim`.
+"""``python -m marl_sa.evaluate --backend fast``: the files of `marl_sa.scenarios` flown by `marl_sa.envs.fastsim`.
 
-The fast backend flies every plan of `marl_sa.airspace` as BlueSky does (tests/test_fastsim.py holds it to
+The fast backend flies every plan of `marl_sa.core.airspace` as BlueSky does (tests/test_fastsim.py holds it to
 BlueSky side by side), here in its ``plugin_replay`` mode: as the MARLSA plugin sees a .scn file replayed
 (its local view for the features, every flight created at its time stamp), so an episode here is the episode
 the BlueSky path replays, at a fraction of the cost: many episodes at once in one process, the policy's forward pass
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marl_sa import airspace
+from marl_sa.core import airspace
 
 # The per-episode numbers both backends must agree on, exactly as episodes.csv writes them.
 CROSSCHECK_COLUMNS = ("aircraft", "nmacs", "los_time_s", "speed_adherence", "sim_time_s", "removed_destination",
@@ -57,17 +57,17 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     rows are the same for any ``envs_at_once`` and any number of workers. ``progress(queue_index, row)`` is
     called as each episode ends. ``device`` (one of ``policy.DEVICES``) is where the batched forward pass
     runs; ``model`` is moved there. Raises ValueError for "cuda" where torch sees no GPU."""
-    from marl_sa.controller import ControllerConfig
-    from marl_sa.env import EnvConfig
-    from marl_sa.fastsim import NO_ADVISORY, FastVectorEnv
-    from marl_sa.policy import policy_actions, policy_probabilities, resolve_device
+    from marl_sa.core.episode import EpisodeRules
+    from marl_sa.envs.fastsim import NO_ADVISORY, FastVectorEnv
+    from marl_sa.envs.types import EnvConfig
+    from marl_sa.rl.policy import policy_actions, policy_probabilities, resolve_device
 
     if sample_seeds is not None and len(sample_seeds) != len(plans):
         raise ValueError(f"sample_seeds: one per plan ({len(plans)}), got {len(sample_seeds)}")
     target = resolve_device(device)
     if model is not None:
         model.to(target)
-    config = EnvConfig(case=case, controller=ControllerConfig(remove_stopped_in_los=stop_in_los))
+    config = EnvConfig(case=case, rules=EpisodeRules(remove_stopped_in_los=stop_in_los))
     env = FastVectorEnv(max(1, min(envs_at_once, len(plans))), 0, config, plans=list(plans), limit_s=limit_s,
                         plugin_replay=True)
     generators: dict[int, np.random.Generator] = {}
@@ -208,7 +208,7 @@ def _fly_worker(conn, parent_pid: int, flights: Sequence[Flight], share: list[tu
     try:
         import torch
 
-        from marl_sa.checkpoint import load_policy
+        from marl_sa.rl.checkpoint import load_policy
 
         torch.set_num_threads(1)
         for f, ks in share:

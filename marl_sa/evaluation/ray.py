@@ -1,7 +1,7 @@
-"""Ray as the parallel engine (``pip install marl-sa[ray]``): the evaluation's episodes as Ray tasks and the
-trainer's rollout environments as Ray actors, on one machine or across a cluster.
+"""Ray for the evaluation (``pip install marl-sa[ray]``): its episodes as Ray tasks, on one machine or across
+a cluster. Ray itself and the trainer's Ray actors are :mod:`marl_sa.envs.ray`'s.
 
-Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluate`` and ``marl_sa.train``
+Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluation.evaluate`` and ``marl_sa.rl.train``
 stay free of it. Every entry point takes ``address``: None starts a local Ray with this machine's cores (and
 shuts it down after); an address (``ray start --head`` printed it, or ``auto``) joins that cluster. Where Ray
 is already running in this process (a caller's ``ray.init``), it is used as it is and left running.
@@ -13,16 +13,9 @@ the pool's worker, one BlueSky kept across episodes as the pool keeps it (a plai
 per episode, or depend on Ray reusing its worker processes), a file that sets up BlueSky's own resolution
 given a fresh one, its episode replayed by ``evaluate.run_episode``. A task whose actor dies, or whose
 simulated time stands still for evaluate's wall guard, becomes a failed row saying so, and a new actor takes
-the next episode. On the fast backend a task flies a chunk of episodes (``evaluate_fast.fly``); one that dies
+the next episode. On the fast backend a task flies a chunk of episodes (``evaluation.fast.fly``); one that dies
 or overruns ``task_timeout_s`` makes failed rows of its chunk. The BlueSky cross-check of a sample runs on
 Ray too.
-
-Training (`RayVectorEnv`): ``marl_sa.vector.VectorEnv``'s interface and batches, its environments in Ray
-actors (one BlueSky each, or a shard of N fast-backend environments) and the learner in this process. Each
-actor asks for one CPU, or an equal share of the cluster's CPUs where it has fewer than actors. A dead actor
-is a ``WorkerError`` as soon as Ray reports its process dead, as a dead worker of VectorEnv is: the trainer
-stops at its last committed update, which ``--resume`` continues. The actor is not restarted and its rollout
-not redone: its episode's simulation state went with it, and a redone rollout would not be the same batch.
 
 Paths travel as they are: a cluster needs the checkpoints, scenario files, ``--out`` and the BlueSky workdir
 at the same place on every node (a shared file system), and marl-sa installed on each.
@@ -37,87 +30,16 @@ import os
 import signal
 import sys
 import tempfile
-import threading
 import time
 import traceback
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from marl_sa import evaluate as E
-from marl_sa.env import EnvConfig
-from marl_sa.vector import VectorEnv, WorkerError, _pack, _Server
+from marl_sa.envs.ray import as_actor, cluster_cpus, connected, death, import_ray, kill
+from marl_sa.evaluation import evaluate as E
+from marl_sa.procs import clip
 
 FAST_TASK_TIMEOUT_S = 3600.0  # wall time for one chunk of fast-backend episodes before its rows fail
-BACKENDS = ("bluesky", "fast")
-
-
-# ------------------------------------------------------------------------------------------- Ray itself
-
-
-def _ray():
-    try:
-        import ray
-    except ImportError as exc:
-        raise RuntimeError("Ray is not installed: pip install 'marl-sa[ray]'") from exc
-    return ray
-
-
-def connect(address: str | None = None) -> bool:
-    """Connect this process to Ray; True when this call started it (the caller then shuts it down).
-
-    ``address`` None starts a local Ray with this machine's cores; otherwise it joins that cluster. Ray's
-    workers' output (BlueSky's chatter) stays in Ray's logs rather than on this terminal."""
-    ray = _ray()
-    if ray.is_initialized():
-        return False
-    previous = signal.getsignal(signal.SIGTERM)
-    if address is None:
-        ray.init(address="local", num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False,
-                 log_to_driver=False)
-    else:
-        ray.init(address=address, log_to_driver=False)
-    # ray.init puts in a SIGTERM handler of its own (sys.exit); the caller's stays, such as evaluate's, which stops
-    # a run as Ctrl-C does and still writes its summary.
-    if previous is not None and threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, previous)
-    return True
-
-
-@contextlib.contextmanager
-def connected(address: str | None = None) -> Iterator[None]:
-    """Ray for the duration of a ``with`` block: started (or joined) on entry, shut down on exit if started here."""
-    started = connect(address)
-    try:
-        yield
-    finally:
-        if started:
-            _ray().shutdown()
-
-
-def cluster_cpus() -> int:
-    """The CPUs of the Ray cluster this process is connected to."""
-    return max(1, int(_ray().cluster_resources().get("CPU", 1)))
-
-
-def _remote(cls, **options):
-    return _ray().remote(**options)(cls)
-
-
-def _death(exc: Exception) -> str:
-    """Ray's account of a dead actor or task, in one line: its exit detail where it gives one."""
-    text = str(exc)
-    for marker in ("Worker exit detail: ", "The actor is dead because "):
-        if marker in text:
-            return E._clip(text.split(marker, 1)[1].split(". ")[0], 200)
-    return E._clip(f"{type(exc).__name__}: {text}", 200)
-
-
-def _killed(actor) -> None:
-    with contextlib.suppress(Exception):
-        _ray().kill(actor, no_restart=True)
 
 
 # ----------------------------------------------------------------------------------- evaluation: BlueSky
@@ -155,7 +77,7 @@ class EpisodeActor:
         self.log_name = Path(log_path).name
         self.init_error = None
         try:
-            from marl_sa import sim
+            from marl_sa.adapter import sim
 
             self.simulation = sim.Simulation(workdir, plugins=("MARLSA", *plugins))
         except Exception as exc:
@@ -165,7 +87,7 @@ class EpisodeActor:
 
     def ready(self) -> tuple[int, str, str | None]:
         """(pid, node address, why BlueSky did not start or None)."""
-        return os.getpid(), _ray().util.get_node_ip_address(), self.init_error
+        return os.getpid(), import_ray().util.get_node_ip_address(), self.init_error
 
     def run(self, job: dict, progress, key: int) -> dict:
         """One episode (``evaluate.run_episode``); its simulated time goes to ``progress`` as it advances."""
@@ -174,7 +96,7 @@ class EpisodeActor:
             return E.run_episode(self.simulation, job, progress=lambda t: progress.report.remote(key, t))
         except Exception as exc:
             traceback.print_exc()
-            why = f"{type(exc).__name__}: {E._clip(exc, 200)}"
+            why = f"{type(exc).__name__}: {clip(exc, 200)}"
             # BlueSky may be left half-updated: the driver retires this actor.
             return {"error": f"the simulation broke ({why}; traceback in logs/{self.log_name})", "metrics": None,
                     "ended": "", "warnings": [], "policy_error": None, "wall_s": 0.0, "restart": True}
@@ -207,15 +129,15 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
               plugins: tuple[str, ...] = (), echo=print, *, address: str | None = None) -> None:
     """``evaluate.run_batch`` on Ray: ``jobs`` on up to ``n_workers`` EpisodeActors (None: one per CPU of the
     cluster), one row appended to ``rows_file`` per finished episode."""
-    ray = _ray()
+    ray = import_ray()
     with connected(address):
         logs = run.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         writer = csv.DictWriter(rows_file, fieldnames=list(E.COLUMNS))
         pending = list(jobs)
         n = min(n_workers or cluster_cpus(), cluster_cpus(), len(pending))
-        actor_cls = _remote(EpisodeActor, num_cpus=1, max_restarts=0, max_task_retries=0)
-        board = _remote(Progress, num_cpus=0).remote()
+        actor_cls = as_actor(EpisodeActor, num_cpus=1, max_restarts=0, max_task_retries=0)
+        board = as_actor(Progress, num_cpus=0).remote()
         keys = iter(range(sys.maxsize))
 
         def spawn(k: int) -> _Runner:
@@ -230,7 +152,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
 
         def retire(r: _Runner) -> None:
             nonlocal next_k
-            _killed(r.actor)
+            kill(r.actor)
             del runners[r.k]
             if any(j[0].label not in run.broken_policies for j in pending):
                 runners[next_k] = spawn(next_k)
@@ -274,7 +196,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                         try:
                             r.pid, r.node, why = ray.get(ref)
                         except ray.exceptions.RayError as exc:
-                            why = _death(exc)
+                            why = death(exc)
                         if why is None:
                             init_failures = 0
                             continue
@@ -290,7 +212,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                         result = ray.get(ref)
                     except ray.exceptions.RayError as exc:
                         record(policy, scenario, job, None,
-                               f"failed: the worker process died ({r.name()}: {_death(exc)}){reached}")
+                               f"failed: the worker process died ({r.name()}: {death(exc)}){reached}")
                         retire(r)
                         continue
                     if result.get("policy_error"):  # not the file's fault: no row, the policy is dropped
@@ -309,8 +231,8 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                         retire(r)
         finally:
             for r in runners.values():
-                _killed(r.actor)
-            _killed(board)
+                kill(r.actor)
+            kill(board)
 
 
 # -------------------------------------------------------------------------------- evaluation: fast backend
@@ -318,8 +240,8 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
 
 def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seeds: tuple[int, ...] | None,
               limits_s: list[float]) -> list[dict]:
-    """A Ray task's chunk of fast-backend episodes: ``evaluate_fast.fly`` over ``plans``, their metrics rows."""
-    from marl_sa.evaluate_fast import fly, limits_of
+    """A Ray task's chunk of fast-backend episodes: ``evaluation.fast.fly`` over ``plans``, their metrics rows."""
+    from marl_sa.evaluation.fast import fly, limits_of
 
     return fly(model, plans, case=case, stop_in_los=stop_in_los, sample_seeds=sample_seeds,
                limit_s=limits_of(plans, limits_s))
@@ -329,14 +251,14 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
              out: Path, *, address: str | None = None, episodes_per_task: int | None = None,
              task_timeout_s: float = FAST_TASK_TIMEOUT_S) -> bool:
     """``evaluate._run_fast`` on Ray: the fast-backend episodes in tasks of ``episodes_per_task`` (default: an
-    even share of the cluster's CPUs, at most evaluate_fast.ENVS_AT_ONCE), as many at once as the cluster has
+    even share of the cluster's CPUs, at most evaluation.fast.ENVS_AT_ONCE), as many at once as the cluster has
     CPUs, one row each as its task ends; then the BlueSky cross-check of a sample (`run_batch`). A task that dies
     or runs past ``task_timeout_s`` makes a failed row of each of its episodes. True: the cross-check failed.
 
     Rows equal the in-process path's, greedy or sampled (each episode draws from its own generator)."""
-    from marl_sa.evaluate_fast import ENVS_AT_ONCE, plan_of
+    from marl_sa.evaluation.fast import ENVS_AT_ONCE, plan_of
 
-    ray = _ray()
+    ray = import_ray()
     with connected(address):
         task = ray.remote(num_cpus=1, max_retries=0)(fly_chunk)
         cpus = cluster_cpus()
@@ -368,7 +290,7 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
                         try:
                             rows = ray.get(ref)
                         except ray.exceptions.RayError as exc:
-                            why = f"its task died ({_death(exc)})"
+                            why = f"its task died ({death(exc)})"
                     else:
                         ray.cancel(ref, force=True)
                     for k, (p, s, job) in enumerate(chunk):
@@ -382,169 +304,3 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
         return E.crosscheck(fast_rows, args, n_workers, workdir, out, replay=run_batch)
-
-
-# --------------------------------------------------------------------------------------------- training
-
-
-class EnvShard:
-    """A Ray actor holding environments ``seeds`` of a RayVectorEnv: one SeparationEnv (its own BlueSky) or a
-    FastVectorEnv of len(seeds). It answers VectorEnv's protocol (`marl_sa.vector._Server`) for each of them."""
-
-    def __init__(self, backend: str, config: EnvConfig, seeds: list[int], workdir):
-        self.backend = backend
-        if backend == "bluesky":
-            from marl_sa.env import SeparationEnv
-
-            if len(seeds) != 1:
-                raise ValueError("a BlueSky actor holds one environment (one BlueSky per process)")
-            self.server = _Server(SeparationEnv(config, seed=seeds[0], workdir=workdir), seeds[0])
-        else:
-            from marl_sa.fastsim import FastVectorEnv
-
-            self.env = FastVectorEnv(len(seeds), 0, config)
-            self.env.seeds = list(seeds)  # reset() seeds environment j from seeds[j]: these, not seed 0's
-            self.episode = np.zeros(len(seeds), dtype=np.int64)
-            self.rows = np.zeros(len(seeds), dtype=np.int64)  # batch rows per environment
-
-    def pid(self) -> tuple[int, str]:
-        return os.getpid(), _ray().util.get_node_ip_address()
-
-    def handle(self, cmd: str, args: list) -> list:
-        """``_Server.handle(cmd, arg)`` for each environment of the shard, ``args`` one per environment."""
-        if self.backend == "bluesky":
-            return [self.server.handle(cmd, args[0])]
-        if cmd == "reset":
-            batch = self.env.reset()  # episode numbers go on counting, as _Server's and FastVectorEnv's do
-            return [(int(e), pack) for e, pack in zip(self.episode, self._packs(batch), strict=True)]
-        if cmd != "step":
-            raise ValueError(f"unknown command {cmd!r}")
-        out = self.env.step(np.frombuffer(b"".join(args), np.int64))
-        bounds = np.concatenate([[0], np.cumsum(self.rows)])
-        finished = {ep["env"]: {k: v for k, v in ep.items() if k != "env"} for ep in out.episodes}
-        finals = self._packs(out.final, only_rows=True)
-        answers = []
-        for j, pack in enumerate(self._packs(out.batch)):
-            a, b = bounds[j], bounds[j + 1]
-            flags = np.stack([out.terminated[a:b], out.truncated[a:b]]).tobytes()
-            if j in finished:
-                self.episode[j] += 1
-            answers.append((out.rewards[a:b].tobytes(), flags, finished.get(j), finals[j], int(self.episode[j]), pack))
-        return answers
-
-    def _packs(self, batch, only_rows: bool = False) -> list:
-        """``vector._pack`` of each environment's rows of ``batch`` (None for one without rows, if ``only_rows``)."""
-        counts = np.bincount(batch.env_index, minlength=len(self.episode))
-        if not only_rows:
-            self.rows = counts
-        packs, start = [], 0
-        for n in counts.tolist():
-            rows = _Rows(batch.callsigns[start:start + n], batch.ownship[start:start + n],
-                         batch.intruders[start:start + n], batch.mask[start:start + n])
-            packs.append(None if only_rows and not n else _pack(rows))
-            start += n
-        return packs
-
-
-@dataclass
-class _Rows:
-    """What ``vector._pack`` reads of a tick."""
-
-    callsigns: Sequence[str]
-    ownship: np.ndarray
-    intruders: np.ndarray
-    mask: np.ndarray
-
-
-class RayVectorEnv(VectorEnv):
-    """`marl_sa.vector.VectorEnv` with its environments in Ray actors: ``reset()`` then ``step(actions)``, the
-    same `Batch` and `VecStep`, and the same batches for the same seed (the fast backend's: those of
-    ``FastVectorEnv(n_envs, seed, config)``).
-
-    ``backend``: "bluesky" (one SeparationEnv per actor) or "fast" (``envs_per_actor`` FastVectorEnv
-    environments per actor; default an even share of the cluster's CPUs). A dead actor raises WorkerError,
-    and so does one that does not answer within ``step_timeout_s`` (``init_timeout_s`` for reset)."""
-
-    def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
-                 step_timeout_s: float = 300.0, *, backend: str = "bluesky", envs_per_actor: int | None = None,
-                 address: str | None = None):
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown backend {backend!r}: one of {', '.join(BACKENDS)}")
-        if backend == "bluesky" and envs_per_actor not in (None, 1):
-            raise ValueError("the bluesky backend holds one environment per actor (one BlueSky per process)")
-        self._init_lockstep(n_envs, seed, config, step_timeout_s)
-        self._actors: list = []
-        self._started_ray = connect(address)
-        try:
-            cpus = cluster_cpus()
-            per_actor = 1 if backend == "bluesky" else (envs_per_actor or math.ceil(n_envs / cpus))
-            if per_actor < 1:
-                raise ValueError(f"envs_per_actor must be at least 1, got {per_actor}")
-            self._shards = [(a, min(a + per_actor, n_envs)) for a in range(0, n_envs, per_actor)]
-            self._shard_of = [j for j, (a, b) in enumerate(self._shards) for _ in range(a, b)]
-            cls = _remote(EnvShard, num_cpus=min(1.0, cpus / len(self._shards)), max_restarts=0,
-                          max_task_retries=0)
-            self._actors = [cls.remote(backend, self.config, self.seeds[a:b], workdir) for a, b in self._shards]
-            self._where = [None] * len(self._actors)
-            self._sent: list[list] = [[] for _ in self._shards]
-            self._refs: list = [None] * len(self._shards)
-            self._answers: list = [None] * len(self._shards)
-        except BaseException:
-            self.close()
-            raise
-
-    def _describe(self, j: int) -> str:
-        a, b = self._shards[j]
-        envs = f"environment {a}" if b - a == 1 else f"environments {a}-{b - 1}"
-        where = self._where[j]
-        return f"environment actor {j} ({envs}" + (f", pid {where[0]} on {where[1]})" if where else ")")
-
-    def _send(self, k: int, msg) -> None:
-        j = self._shard_of[k]
-        self._sent[j].append(msg)
-        if k == self._shards[j][1] - 1:  # the shard's last environment: its commands go as one call
-            cmd = msg[0]
-            self._refs[j] = self._actors[j].handle.remote(cmd, [arg for _, arg in self._sent[j]])
-            self._sent[j] = []
-
-    def _recv(self, k: int, timeout_s: float):
-        ray = _ray()
-        j = self._shard_of[k]
-        a, b = self._shards[j]
-        if self._answers[j] is None:
-            try:
-                self._answers[j] = ray.get(self._refs[j], timeout=timeout_s)
-            except ray.exceptions.GetTimeoutError as exc:
-                raise WorkerError(f"{self._describe(j)} did not answer in {timeout_s:.0f} s") from exc
-            except ray.exceptions.RayActorError as exc:
-                raise WorkerError(f"{self._describe(j)} died ({_death(exc)}); its episode is lost") from exc
-            except ray.exceptions.RayTaskError as exc:
-                raise WorkerError(f"{self._describe(j)} failed:\n{exc}") from exc
-            if self._where[j] is None:
-                with contextlib.suppress(Exception):
-                    self._where[j] = ray.get(self._actors[j].pid.remote(), timeout=timeout_s)
-        answer = self._answers[j][k - a]
-        if k == b - 1:
-            self._answers[j], self._refs[j] = None, None
-        return answer
-
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Kill every actor (and the local Ray, if this env started it)."""
-        if self._closed:
-            return
-        self._closed = True
-        for actor in self._actors:
-            _killed(actor)
-        self._actors = []
-        if self._started_ray:
-            _ray().shutdown()
-
-    @property
-    def pids(self) -> list[int]:
-        """The actors' process ids, in shard order (on their own nodes)."""
-        ray = _ray()
-        for j, actor in enumerate(self._actors):
-            if self._where[j] is None:
-                self._where[j] = ray.get(actor.pid.remote())
-        return [w[0] for w in self._where if w is not None]
-

@@ -1,10 +1,10 @@
 """The observation's layout, in one place: the ownship and intruder features in column order, their widths, and
 the scale the policy divides each by.
 
-Every module that builds, sizes, checks or reads observations takes the layout from here: `marl_sa.features`
+Every module that builds, sizes, checks or reads observations takes the layout from here: `marl_sa.core.features`
 computes the columns, the environments and the rollout size their arrays, the policy builds its input layers
-and scale vectors, `marl_sa.policy_file` the shapes of a checkpoint's input layers, the trainer reads the
-columns it reports. A new feature is a member here with its scale, and its computation in `marl_sa.features`.
+and scale vectors, `marl_sa.rl.policy_file` the shapes of a checkpoint's input layers, the trainer reads the
+columns it reports. A new feature is a member here with its scale, and its computation in `marl_sa.core.features`.
 
 A member's value is its column: ``intruders[..., Intruder.LOS]``. The features are SI (m, m/s); scaling for the
 network is the policy's input layer, which divides each column by the `PolicyConfig` scale its kind names
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-from marl_sa.units import R_PZ_M, kt_to_mps
+from marl_sa.core.units import R_PZ_M, kt_to_mps
 
 
 class Ownship(IntEnum):

@@ -1,7 +1,7 @@
 """The multi-agent environment: a PettingZoo ``ParallelEnv`` over one BlueSky simulation.
 
 One step is one simulated second. Agents are callsigns: an aircraft joins ``agents`` in the second it
-appears and leaves when the controller removes it (destination, expected arrival + 20 min, NMAC):
+appears and leaves when the episode tracker removes it (destination, expected arrival + 20 min, NMAC):
 ``terminations``. The episode time limit gives ``truncations`` instead, so that PPO can bootstrap it.
 An episode ends when every aircraft is gone and no spawn is left; seconds in which the sky is empty
 between two spawns carry no agent and are skipped inside one ``step``.
@@ -12,11 +12,11 @@ never bootstrapped from); at the time limit the aircraft still flying are trunca
 observation, for bootstrapping, and a flight that would spawn in that last second never appears.
 
 A flight is spawned at its planned time unless an aircraft is within ``SPAWN_CLEARANCE_M`` of its spawn
-point (one that hovers there: the plans keep nominal traffic 1 NM apart, see ``marl_sa.airspace``); it then
+point (one that hovers there: the plans keep nominal traffic 1 NM apart, see ``marl_sa.core.airspace``); it then
 waits, second by second, until the point is clear.
 
-State extraction, removals and rewards are the MARLSA plugin's own (:class:`marl_sa.controller.Controller`),
-the simulation is driven through :mod:`marl_sa.sim`: the environment adds the episode generator and the
+State extraction, removals and rewards are the MARLSA plugin's own (:class:`marl_sa.core.episode.EpisodeTracker`),
+the simulation is driven through :mod:`marl_sa.adapter.sim`: the environment adds the episode generator and the
 PettingZoo bookkeeping, nothing else.
 """
 
@@ -24,57 +24,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from marl_sa import airspace, sim
-from marl_sa.controller import Controller, ControllerConfig, Tick
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.adapter import sim
+from marl_sa.core import airspace
+from marl_sa.core.episode import EpisodeTracker, Tick
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
+from marl_sa.envs.types import SPAWN_CLEARANCE_M, EnvConfig, check_plan
 
 N_ACTIONS = 3
-# A new aircraft is not put within this distance of one already there (an aircraft hovering at the entry):
-# the plans' own spacing keeps nominal traffic at least this far apart, so only stopped traffic delays a spawn.
-SPAWN_CLEARANCE_M = airspace.C_SPAWN_CLEARANCE_M
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """An environment's episode generator and limits."""
-
-    case: str = "training"  # any airspace case: training, a, b, c
-    max_episode_s: float | None = None  # truncate here; None: the plan's natural end + 1 h of margin
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    settings: sim.SimSettings = field(default_factory=sim.SimSettings)
-    # Fly this episode at every reset instead of drawing one from the case (a benchmark, a fixed scenario);
-    # its callsigns must be among the case's possible agents. reset(options={"plan": ...}) overrides it.
-    plan: airspace.EpisodePlan | None = None
-
-    def __post_init__(self):
-        # Checked here, in the caller's process, rather than in a vector worker after BlueSky's start.
-        if self.case not in airspace.CASES:
-            raise ValueError(f"unknown case {self.case!r}: expected one of {', '.join(airspace.CASES)}")
-        if self.max_episode_s is not None and not self.max_episode_s > 0:
-            raise ValueError(f"max_episode_s must be > 0 (or None), got {self.max_episode_s}")
-        if self.plan is not None:
-            check_plan(self.plan, self.case)
-
-
 def max_aircraft(case: str) -> int:
     return airspace.MAX_AIRCRAFT[case]
-
-
-def check_plan(plan: airspace.EpisodePlan, case: str) -> None:
-    """Raise ValueError unless ``plan``'s callsigns are unique and among ``case``'s possible agents."""
-    possible = airspace.possible_callsigns(case)
-    callsigns = plan.callsigns
-    if len(set(callsigns)) != len(callsigns) or not set(callsigns) <= set(possible):
-        raise ValueError(f"plan callsigns must be unique and among the possible agents of case {case!r} "
-                         f"({possible[0]}..{possible[-1]}); got {list(callsigns)}")
 
 
 class StepOut(NamedTuple):
@@ -94,7 +60,7 @@ class SeparationEnv(ParallelEnv):
     ``config`` picks the airspace case and limits; ``seed`` seeds the episode generator (None: fresh
     entropy); ``workdir`` is BlueSky's working folder (navdata cache, output). ``reset(seed=s)`` replays
     an episode exactly; ``reset(options={"plan": plan})`` (or ``EnvConfig(plan=...)``) flies a given
-    :class:`marl_sa.airspace.EpisodePlan` whose callsigns are among ``possible_agents``.
+    :class:`marl_sa.core.airspace.EpisodePlan` whose callsigns are among ``possible_agents``.
     """
 
     metadata = {"name": "marl_sa_separation_v0", "render_modes": ["rgb_array"]}
@@ -106,9 +72,9 @@ class SeparationEnv(ParallelEnv):
         self.render_mode = render_mode
         self._track: list[tuple] = []  # (time_s, callsign, east_m, north_m, alt_m, cas_mps) a second, to render
         self.config = config or EnvConfig()
-        # The plugin's controller runs here in-process (self.controller); the plugin itself is not loaded,
+        # The plugin's episode tracker runs here in-process (self.tracker); the plugin itself is not loaded,
         # or its own timed function would extract and remove a second time.
-        self.controller = Controller(self.config.controller)
+        self.tracker = EpisodeTracker(self.config.rules)
         self._rng = np.random.default_rng(seed)
         self.max_aircraft = max_aircraft(self.config.case)
         self.max_intruders = self.max_aircraft - 1
@@ -118,7 +84,7 @@ class SeparationEnv(ParallelEnv):
         self.tick: Tick | None = None
         self._pending: list = []
         self._limit_s = math.inf
-        self._snap: sim.Snapshot | None = None  # the last second's snapshot, and what it removed
+        self._snap: Snapshot | None = None  # the last second's snapshot, and what it removed
         self._snap_removed: dict[str, str] = {}
         big = np.float32(1e7)  # features are in m and m/s; nothing in a 30 NM sector comes near this
         self._obs_space = gymnasium.spaces.Dict({
@@ -152,9 +118,9 @@ class SeparationEnv(ParallelEnv):
         self.plan = plan
         self._pending = list(plan.flights)  # in spawn order
         self._limit_s = (self.config.max_episode_s if self.config.max_episode_s is not None
-                         else airspace.expected_duration_s(plan) + self.config.controller.eta_buffer_s + 3600.0)
+                         else airspace.expected_duration_s(plan) + self.config.rules.eta_buffer_s + 3600.0)
         self._sim.reset(episode_seed, self.config.settings, plan.centre_lat_deg, plan.centre_lon_deg)
-        self.controller.reset()
+        self.tracker.reset()
         self._snap, self._snap_removed = None, {}
         self._track = []
         self.agents = []
@@ -195,7 +161,7 @@ class SeparationEnv(ParallelEnv):
         if self.tick is None or not self.agents:
             raise RuntimeError("step called on a finished episode or before reset(): call reset() first")
         acting = self.tick.callsigns
-        sim.set_cas_targets(acting, self.controller.cas_targets(self.tick, actions))
+        sim.set_cas_targets(acting, self.tracker.cas_targets(self.tick, actions))
         first, last = self._advance()
         truncate = bool(last.time_s >= self._limit_s)
         removed = first.removed if last is first else {**first.removed, **last.removed}
@@ -221,7 +187,7 @@ class SeparationEnv(ParallelEnv):
             self.agents = list(last.callsigns)
         done = not self.agents
         return StepOut(last, rewards, terminated, truncated, removed, truncate, done,
-                       self.controller.summary() if done else None)
+                       self.tracker.summary() if done else None)
 
     def _advance(self) -> tuple[Tick, Tick]:
         """Step one second; then, while the sky is empty and spawns remain, on to the next spawn.
@@ -233,7 +199,7 @@ class SeparationEnv(ParallelEnv):
             self._spawn_due()
             self._sim.step()
             snap = self._sim.snapshot()
-            tick = self.controller.update(snap, with_reward=True, route_remaining_m=sim.route_remaining_m)
+            tick = self.tracker.update(snap, with_reward=True, route_remaining_m=sim.route_remaining_m)
             if tick.removed:
                 sim.delete(tick.removed)
             self._snap, self._snap_removed = snap, tick.removed
@@ -342,5 +308,5 @@ def _rows(tick: Tick, keep: np.ndarray) -> Tick:
 
 
 def parallel_env(**kwargs) -> SeparationEnv:
-    """PettingZoo's factory convention: ``marl_sa.env.parallel_env(render_mode="rgb_array")``."""
+    """PettingZoo's factory convention: ``marl_sa.envs.env.parallel_env(render_mode="rgb_array")``."""
     return SeparationEnv(**kwargs)

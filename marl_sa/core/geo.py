@@ -7,7 +7,7 @@ kinematics to within cos(lat) / cos(lat0) - 1 (below 4e-5 within 30 NM of the eq
 
 import numpy as np
 
-from marl_sa.units import EARTH_RADIUS_M
+from marl_sa.core.units import EARTH_RADIUS_M
 
 
 def enu_to_latlon(east_m, north_m, lat0_deg: float, lon0_deg: float):

@@ -1,10 +1,10 @@
 """The batched backend: many environments of any case in one NumPy program, no BlueSky.
 
-`FastVectorEnv` has the interface and the semantics of `marl_sa.vector.VectorEnv` (reset, step, close,
+`FastVectorEnv` has the interface and the semantics of `marl_sa.envs.vector.VectorEnv` (reset, step, close,
 pids, context manager; the same `Batch` and `VecStep`) and the same traffic: worker seed k is
 ``SeedSequence(seed).generate_state(n_envs)[k]`` and each reset draws the episode seed from
 ``default_rng(worker_seed).integers(2**31)``, so a seed flies the BlueSky env's plans. Only the simulator
-is replaced. It flies every plan `marl_sa.airspace` makes (SUPPORTED_CASES: the training sector and cases a,
+is replaced. It flies every plan `marl_sa.core.airspace` makes (SUPPORTED_CASES: the training sector and cases a,
 b and c) and refuses, naming the flight, any plan it cannot fly as BlueSky does (`check_flyable`). For
 evaluation, ``plans=`` is a queue: every episode of every environment takes its next plan, and an environment
 whose queue has run dry stops (`queue_done`); ``limit_s`` sets each plan's time limit, and the action
@@ -25,7 +25,7 @@ BlueSky at DT 1 (tests/test_fastsim.py flies both side by side: positions within
 switches, removals and metrics, second by second):
 
 * Spawn. `SeparationEnv` stacks CRE/ADDWPT/LNAV/VNAV once sim time >= the spawn time, unless an aircraft in
-  the sky is within `env.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by
+  the sky is within `types.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by
   second, and a later flight may go first: BlueSky's rows, and so the batch's, are in creation order).
   BlueSky runs the commands at the start of the next 1 s step, which also moves the aircraft: a flight due at
   t is first seen at ceil(t) + 1. The stack reads the commands' text: lat/lon with 8 decimals, CAS in kt with
@@ -52,7 +52,7 @@ switches, removals and metrics, second by second):
   a turn (turn speeds need VNAV). On the training sector's straight one-waypoint diameters none of this
   binds: no rate-limited turn (under 0.001 deg per step), no turn distance, and passing is the leg-direction
   clause, so those environments fly `fly_second`, the same bits at less cost; multi-waypoint plans fly
-  `fly_route_second`. Arrival: the controller sees LNAV off (and removes the aircraft, "destination") in the
+  `fly_route_second`. Arrival: the episode tracker sees LNAV off (and removes the aircraft, "destination") in the
   snapshot one second after the last waypoint is passed.
 * Speed. The CAS target becomes a TAS target (`vcasormach2tas`), limited to [vmin, vmax] = [-20, 71.95]
   m/s (OpenAP EC35; for rotorcraft BlueSky applies these CAS limits to TAS), and TAS moves to it at a constant
@@ -63,16 +63,16 @@ switches, removals and metrics, second by second):
   2 m/s would send the aircraft to vmax. `fly_second` models that reading; `sim.set_cas_targets` keeps the
   env's targets out of the band (the nearer of 0 and 2 m/s), and so does this module (`outside_mach_band`).
 
-The per-second logic is the controller's (`Controller.update`): desired CAS = the CAS of the first tick,
+The per-second logic is the episode tracker's (`EpisodeTracker.update`): desired CAS = the CAS of the first tick,
 deadline = first-seen time + route length left (`sim.route_remaining_m`: to the active waypoint and along
 every leg after it) / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival, deadline and (case c's
 early termination, when the config switches it on) stopped in LoS, and the reward, features and LoS/NMAC
-events from the shared kernels the controller uses (the geometry once, then `PairGeometry.separation_masks`,
+events from the shared kernels the episode tracker uses (the geometry once, then `PairGeometry.separation_masks`,
 `reward.reward_of`, `features.observe_pairs`), each called once per second for all environments: the
 geometry is `metrics.pairwise_groups`, which pairs each aircraft with its own environment's aircraft only
 (E n^2 pair entries, not the (E n)^2 of one sky of them all), bit for bit as a call per environment would.
 The episode metrics are `metrics.EpisodeMetrics`'s sums kept as arrays. ``reference=True`` runs the shared
-`Controller` itself, one per environment and one call per second (several times slower): the tests hold the
+`EpisodeTracker` itself, one per environment and one call per second (several times slower): the tests hold the
 batched path to it.
 """
 
@@ -86,15 +86,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa import airspace, features, geo, metrics
-from marl_sa.controller import HOLD, Controller
-from marl_sa.env import SPAWN_CLEARANCE_M, EnvConfig, check_plan
-from marl_sa.metrics import HOVER_CAS_MPS
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
-from marl_sa.reward import reward_of
-from marl_sa.sim import Snapshot
-from marl_sa.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
-from marl_sa.vector import Batch, VecStep, WorkerError
+from marl_sa.core import airspace, features, geo, metrics
+from marl_sa.core.episode import HOLD, EpisodeTracker
+from marl_sa.core.metrics import HOVER_CAS_MPS
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.reward import reward_of
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
+from marl_sa.envs.types import SPAWN_CLEARANCE_M, Batch, EnvConfig, VecStep, WorkerError, check_plan
 
 SUPPORTED_CASES = ("training", "a", "b", "c")
 ACTYPE = "EC35"
@@ -137,7 +136,7 @@ MAX_ROUTE_WAYPOINTS = 2
 
 DT_S = 1.0
 SPAWN_EPS_S = 1e-9  # env.py spawns a flight when spawn_time <= now + 1e-9
-_CAUSES = ("nmac", "destination", "eta", "stopped_in_los")  # codes 1-4; the controller's precedence, first wins
+_CAUSES = ("nmac", "destination", "eta", "stopped_in_los")  # codes 1-4; the episode tracker's precedence, first wins
 
 
 # --- the EC35 on a one-waypoint route, one BlueSky second (aero.py, geo/_geo.py, traffic/*.py) --------------
@@ -361,7 +360,7 @@ def route_remaining_m(lat_deg, lon_deg, wplat_deg, wplon_deg, iactwp, n_wp):
 
 
 def plugin_view(lat_deg, lon_deg, vel_mps, hdg_deg, lat0_deg, lon0_deg):
-    """The MARLSA plugin's local view (marl_sa.advisor.local_view, through the same `geo.stereographic_view`):
+    """The MARLSA plugin's local view (marl_sa.deploy.advisor.local_view, through the same `geo.stereographic_view`):
     positions on a stereographic projection about (lat0, lon0), velocities and headings turned by each
     aircraft's grid convergence. Returns (pos (N, 2), vel (N, 2), heading (N,))."""
     return geo.stereographic_view(lat_deg, lon_deg, vel_mps, hdg_deg, lat0_deg, lon0_deg)
@@ -375,11 +374,11 @@ def _stack_float(value: float, fmt: str) -> float:
 class FastVectorEnv:
     """``n_envs`` environments of ``config.case`` in one process; ``reset()`` then ``step(actions)``.
 
-    A drop-in for `marl_sa.vector.VectorEnv` in training (``workdir`` and ``step_timeout_s`` are accepted
+    A drop-in for `marl_sa.envs.vector.VectorEnv` in training (``workdir`` and ``step_timeout_s`` are accepted
     and unused: there is no BlueSky and no worker). Beyond its interface: ``removals``, the removals of the
     last call as (env, callsign, cause, time_s); `time_s`; `snapshot(k)`, environment k's traffic as a
-    `sim.Snapshot`; ``reset(plans=...)``, the first episode's plan of each environment. ``reference=True`` runs
-    the shared `Controller` per environment and second instead of the batched logic: the same results, several
+    `Snapshot`; ``reset(plans=...)``, the first episode's plan of each environment. ``reference=True`` runs
+    the shared `EpisodeTracker` per environment and second instead of the batched logic: the same results, several
     times slower (the tests' yardstick).
 
     ``plans`` (any iterable of `airspace.EpisodePlan`, read lazily): the plan queue of an evaluation. Every
@@ -403,9 +402,9 @@ class FastVectorEnv:
         self.n_envs = n_envs
         self.seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n_envs)]
         self.reference = reference
-        ccfg = self.config.controller
-        self._controllers = [Controller(ccfg) for _ in range(n_envs)]  # cas_targets; the whole tick if reference
-        ref = metrics.EpisodeMetrics()  # the event definitions of the controller's metrics
+        ccfg = self.config.rules
+        self._trackers = [EpisodeTracker(ccfg) for _ in range(n_envs)]  # cas_targets; the whole tick if reference
+        ref = metrics.EpisodeMetrics()  # the event definitions of the episode tracker's metrics
         self._m_radii = (ref.r_pz_m, ref.r_nmac_m, ref.h_pz_m, ref.h_nmac_m)
         self._m_tol_mps = ref.adherence_tol_mps
         self.n_slots = n_s = airspace.MAX_AIRCRAFT[self.config.case]
@@ -431,7 +430,7 @@ class FastVectorEnv:
         self._cs = [""] * (n_envs * n_s)  # callsign of flat slot e * S + s
         self._n_created = np.zeros(n_envs, dtype=np.int64)
         self._active, self._lnav = b1(), b1()
-        self._seen, self._lnav_seen = b1(), b1()  # the controller's record: first tick done, LNAV seen on
+        self._seen, self._lnav_seen = b1(), b1()  # the episode tracker's record: first tick done, LNAV seen on
         self._lat, self._lon, self._hdg, self._tas, self._cas = (f8() for _ in range(5))
         # Flat slot-major (E * S, 2), so that a batch's rows are one gather: east/north m from the centre at the
         # last tick (the snapshot's pos_m) and the ground velocity east/north m/s.
@@ -540,7 +539,7 @@ class FastVectorEnv:
             advised, acts = rows[advise], actions[advise]
         tick = SimpleNamespace(callsigns=advised, cas_mps=self._cas.ravel()[advised], vmin_mps=EC35_VMIN_MPS,
                                vmax_mps=EC35_VMAX_MPS)
-        targets = self._controllers[0].cas_targets(tick, acts.astype(np.int64, copy=False))
+        targets = self._trackers[0].cas_targets(tick, acts.astype(np.int64, copy=False))
         self._selspd.ravel()[advised] = outside_mach_band(targets)  # as sim.set_cas_targets writes them
 
         self.removals = []
@@ -559,7 +558,7 @@ class FastVectorEnv:
         for k in done.tolist():
             # The time limit takes what still flies out of the sky, without a removal cause.
             self._active[k] = False
-            row = self._controllers[k].summary() if self.reference else self._metrics_row(k)
+            row = self._trackers[k].summary() if self.reference else self._metrics_row(k)
             finished = dict(row, env_seed=self.seeds[k], episode=int(self._episode[k]))
             if self._queue is not None:
                 plan = self.plans[k]
@@ -613,7 +612,7 @@ class FastVectorEnv:
         return self._time.copy()
 
     def snapshot(self, k: int) -> Snapshot:
-        """Environment k's aircraft now, as `marl_sa.sim.snapshot` reads them from BlueSky."""
+        """Environment k's aircraft now, as `marl_sa.adapter.sim.snapshot` reads them from BlueSky."""
         slots = np.flatnonzero(self._active[k])
         n = slots.size
         lat, lon = self._lat[k, slots], self._lon[k, slots]
@@ -664,7 +663,7 @@ class FastVectorEnv:
             self._limit[k] = float(self._limit_of(plan))
         else:
             self._limit[k] = (cfg.max_episode_s if cfg.max_episode_s is not None
-                              else airspace.expected_duration_s(plan) + cfg.controller.eta_buffer_s + 3600.0)
+                              else airspace.expected_duration_s(plan) + cfg.rules.eta_buffer_s + 3600.0)
         self._time[k] = 0.0
         self._n_created[k] = 0
         for flags in (self._active, self._lnav, self._seen, self._lnav_seen):
@@ -676,7 +675,7 @@ class FastVectorEnv:
         self._m_removed[k] = 0
         self._m_nmac_pairs[k] = set()
         self._view_centre[k] = np.nan
-        self._controllers[k].reset()
+        self._trackers[k].reset()
         self._slot_by_cs[k] = {}
         self._ticks[k] = self._ref_snap[k] = None
         self._ref_removed[k] = {}
@@ -859,9 +858,9 @@ class FastVectorEnv:
             for a, value in zip(self._leg, active, strict=True):
                 a.ravel()[f] = value
 
-    # --- the controller's second, batched -----------------------------------------------------------
+    # --- the episode tracker's second, batched -----------------------------------------------------------
     def _tick(self, sub, envs: np.ndarray, with_reward: bool) -> None:
-        """Controller.update for the environments ``envs`` (= ``sub``): metrics, reward, removals."""
+        """EpisodeTracker.update for the environments ``envs`` (= ``sub``): metrics, reward, removals."""
         n_s = self.n_slots
         self._geometry = None
         act = self._active[sub]
@@ -885,7 +884,7 @@ class FastVectorEnv:
         self._pos[flat] = pos
         alt = self._alt.ravel()[flat]
 
-        # The geometry once for metrics, reward and the next batch's features, as the controller shares it;
+        # The geometry once for metrics, reward and the next batch's features, as the episode tracker shares it;
         # each environment's own pairs only.
         pairs = metrics.pairwise_groups(pos, vel, alt, env_of)
         # EpisodeMetrics.update, summed per environment.
@@ -893,7 +892,7 @@ class FastVectorEnv:
         n = act.sum(axis=1)
         self._m_aircraft_s[sub] += n
         self._m_density[sub] = np.maximum(self._m_density[sub], n)
-        abs_deviation = np.abs(cas - desired)  # once for the adherence and the reward, as the controller does
+        abs_deviation = np.abs(cas - desired)  # once for the adherence and the reward, as the episode tracker does
         adherent = np.bincount(env_of, metrics.adherent(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
         strict = np.bincount(env_of, metrics.adherent_strict(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
         los_pairs = 0.5 * np.bincount(env_of, los.sum(axis=1), minlength=self.n_envs)
@@ -906,7 +905,7 @@ class FastVectorEnv:
             for i, j in zip(*pairs.partners(nmac), strict=True):
                 self._m_nmac_pairs[env_of[i]].add(tuple(sorted((self._cs[flat[i]], self._cs[flat[j]]))))
 
-        cfg = self.config.controller
+        cfg = self.config.rules
         if with_reward:
             rc = cfg.reward
             r_los, r_nmac = pairs.separation_masks(rc.r_pz_m, rc.r_nmac_m, rc.h_pz_m, rc.h_nmac_m, alt)
@@ -954,7 +953,7 @@ class FastVectorEnv:
         return pos, vel
 
     def _first_seen(self, sub, new: np.ndarray) -> None:
-        """The controller's record of an aircraft: desired CAS = CAS now (the plugin: the CAS it was created with,
+        """The episode tracker's record of an aircraft: desired CAS = CAS now (the plugin: the CAS it was created with,
         its selected speed until its first advisory); the deadline from the route left."""
         cas, tas = self._cas[sub], self._tas[sub]
         desired = self._selspd[sub] if self.plugin_replay else cas
@@ -965,7 +964,7 @@ class FastVectorEnv:
             length_m = _remaining_m(self._wplat[sub], self._wplon[sub], self._lat[sub], self._lon[sub])
         ratio = np.where(cas > 1.0, tas / np.where(cas > 1.0, cas, 1.0), 1.0)
         deadline = (self._time[sub][:, None] + length_m / np.maximum(desired * ratio, 1.0)
-                    + self.config.controller.eta_buffer_s)
+                    + self.config.rules.eta_buffer_s)
         self._desired[sub] = np.where(new, desired, self._desired[sub])
         self._deadline[sub] = np.where(new, deadline, self._deadline[sub])
         self._seen[sub] |= new
@@ -989,11 +988,11 @@ class FastVectorEnv:
             row[f"removed_{cause}"] = int(self._m_removed[k, _CAUSES.index(cause)])
         return row
 
-    # --- the same second as env.py and the shared Controller run it (reference mode) ------------------
+    # --- the same second as env.py and the shared EpisodeTracker run it (reference mode) ------------------
     def _advance_reference(self, k: int, with_reward: bool) -> None:
-        """SeparationEnv._advance for environment k, second by second, with its own `Controller`."""
+        """SeparationEnv._advance for environment k, second by second, with its own `EpisodeTracker`."""
         sub = np.array([k])
-        controller = self._controllers[k]
+        tracker = self._trackers[k]
         while True:
             due = self._due(k)
             if due.any():
@@ -1006,7 +1005,7 @@ class FastVectorEnv:
                 self._spawn(k, np.flatnonzero(due), occupied)
                 if self.plugin_replay:  # the plugin's create hook: desired CAS = the CAS of CRE
                     for s in range(created, int(self._n_created[k])):
-                        controller.register(self._cs[k * self.n_slots + s], float(self._selspd[k, s]))
+                        tracker.register(self._cs[k * self.n_slots + s], float(self._selspd[k, s]))
             self._fly(sub)
             self._time[sub] += DT_S
             snap = self.snapshot(k)
@@ -1017,7 +1016,7 @@ class FastVectorEnv:
                                             *self._view_centre[k])
                 snap = replace(snap, pos_m=pos, vel_mps=vel, heading_deg=hdg, centre_lat_deg=self._view_centre[k, 0],
                                centre_lon_deg=self._view_centre[k, 1])
-            tick = controller.update(snap, with_reward=True, route_remaining_m=lambda cs: self.route_remaining_m(k, cs))
+            tick = tracker.update(snap, with_reward=True, route_remaining_m=lambda cs: self.route_remaining_m(k, cs))
             for cs, cause in tick.removed.items():
                 s = self._slot_by_cs[k][cs]
                 self._active[k, s] = False
@@ -1060,7 +1059,7 @@ class FastVectorEnv:
             flat = (envs[:, None] * self.n_slots + np.arange(self.n_slots))[self._active[envs]]
         if self.reference:
             return (flat, *self._observe_reference(flat, envs))
-        ccfg = self.config.controller
+        ccfg = self.config.rules
         if self._geometry is not None and np.array_equal(self._geometry[0], flat):
             pairs = self._geometry[1]
         else:  # environments that started an episode since the last tick of them all: their positions now
@@ -1140,7 +1139,7 @@ def check_flyable(plan: airspace.EpisodePlan) -> None:
 def _check_supported(config: EnvConfig) -> None:
     if config.case not in SUPPORTED_CASES:
         raise ValueError(f"the fast backend simulates cases {', '.join(SUPPORTED_CASES)}, not case "
-                         f"{config.case!r}: run it on BlueSky (marl_sa.vector.VectorEnv)")
+                         f"{config.case!r}: run it on BlueSky (marl_sa.envs.vector.VectorEnv)")
     st = config.settings
     if st.dt_s != DT_S:
         raise ValueError(f"the fast backend steps {DT_S:g} s, as the paper's agents act; got settings.dt_s={st.dt_s}")

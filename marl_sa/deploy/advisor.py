@@ -6,7 +6,7 @@ can be wrong lives here, where it is tested. A command never raises into BlueSky
 
 Separation events are counted in 3-D, as BlueSky's own detection does: a loss of separation needs a
 horizontal distance of at most 5 NM and less than 1000 ft vertically, an NMAC at most 500 ft
-horizontally and less than 100 ft vertically (see :mod:`marl_sa.metrics`). Aircraft are identified
+horizontally and less than 100 ft vertically (see :mod:`marl_sa.core.metrics`). Aircraft are identified
 by callsign; BlueSky's rows shift on every delete.
 """
 
@@ -23,9 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import geo, sim
-from marl_sa.controller import DECREASE, HOLD, INCREASE, Controller, ControllerConfig, Tick
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.adapter import sim
+from marl_sa.core import geo
+from marl_sa.core.episode import DECREASE, HOLD, INCREASE, EpisodeRules, EpisodeTracker, Tick
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 LOG_COLUMNS = ("time_s", "callsign", "east_m", "north_m", "lat_deg", "lon_deg", "alt_m", "cas_mps",
                "desired_cas_mps", "action", "removed")
@@ -40,7 +42,7 @@ def current_host() -> Host | None:
     return _current
 
 
-def local_view(snap: sim.Snapshot, lat0_deg: float, lon0_deg: float) -> sim.Snapshot:
+def local_view(snap: Snapshot, lat0_deg: float, lon0_deg: float) -> Snapshot:
     """The snapshot on a stereographic projection about (lat0, lon0): distances true for any scene.
 
     BlueSky scenarios are not all 30 NM sectors: ``0-demo-scenario.scn`` spans Europe. The snapshot's own
@@ -144,13 +146,13 @@ class NetworkAdvisor(Advisor):
 
     @classmethod
     def load(cls, path: str | Path, deterministic: bool = True) -> NetworkAdvisor:
-        from marl_sa.checkpoint import load_policy  # torch is only needed once a network is loaded
+        from marl_sa.rl.checkpoint import load_policy  # torch is only needed once a network is loaded
 
         model, cfg, extra = load_policy(path)
         return cls(model, str(path), deterministic, cfg, extra)
 
     def actions(self, tick):
-        from marl_sa.policy import policy_actions
+        from marl_sa.rl.policy import policy_actions
 
         if not tick.callsigns:
             return np.zeros(0, dtype=np.int64)
@@ -171,7 +173,7 @@ def make_advisor(spec: str) -> Advisor:
         return MvpAdvisor()
     path = Path(key).expanduser()
     try:
-        from marl_sa import checkpoint
+        from marl_sa.rl import checkpoint
     except ImportError as exc:
         raise PolicyError(f"checkpoints cannot be loaded in this installation ({exc})") from exc
     try:
@@ -223,12 +225,12 @@ def split_args(argline: str) -> list[str]:
 
 
 class Host:
-    """The state of one MARLSA plugin instance: its controller, advisor, log and messages."""
+    """The state of one MARLSA plugin instance: its episode tracker, advisor, log and messages."""
 
     def __init__(self, echo: Callable[[str], None] | None = None):
         global _current
         self.echo = echo or (lambda text: None)
-        self.cfg = ControllerConfig()
+        self.cfg = EpisodeRules()
         self.advisor: Advisor = NoAdvisor()
         self.enabled = False
         self._log_file = None
@@ -245,7 +247,7 @@ class Host:
     # --- lifecycle ------------------------------------------------------------------------------------
     def reset(self) -> None:
         """A new episode: BlueSky reset (RESET, IC) or MARLSA RESET. The policy and ON/OFF stay."""
-        self.controller = Controller(self.cfg)
+        self.tracker = EpisodeTracker(self.cfg)
         self.ticks = 0
         self._centre: tuple[float, float] | None = None
         self.warnings.clear()
@@ -265,7 +267,7 @@ class Host:
     def created(self, callsigns, cas_mps, actypes=None) -> None:
         """New aircraft: their desired CAS is the CAS they were created with (a reused callsign starts over)."""
         for cs, cas in zip(callsigns, np.asarray(cas_mps, dtype=float), strict=True):
-            self.controller.register(cs, float(cas))
+            self.tracker.register(cs, float(cas))
         for cs, actype in zip(callsigns, actypes or (), strict=False):
             substitute = sim.performance_substitute(actype)
             if substitute is not None:
@@ -307,7 +309,7 @@ class Host:
             snap = local_view(snap, *self._centre)
         advising = self.enabled and self.advisor.issues_advisories
         prior_desired = self._known_desired(snap) if self._log_writer is not None else None
-        tick = self.controller.update(snap, with_features=advising and self.advisor.needs_features,
+        tick = self.tracker.update(snap, with_features=advising and self.advisor.needs_features,
                                       route_remaining_m=sim.route_remaining_m, dt_s=dt_s)
         self.ticks += 1
         if tick.removed:
@@ -318,7 +320,7 @@ class Host:
         if advising and tick.callsigns:
             actions = self._valid_actions(self.advisor.actions(tick), len(tick.callsigns))
         if actions is not None:
-            targets = self.controller.cas_targets(tick, actions)
+            targets = self.tracker.cas_targets(tick, actions)
             self._warn_envelope(snap, tick, actions)
             sim.set_cas_targets(tick.callsigns, targets)
         if self._log_writer is not None:
@@ -343,7 +345,7 @@ class Host:
                            f"policy {self.advisor.name}: it steers the aircraft beside (and over) MARLSA's "
                            "advisories; RESO OFF leaves them to MARLSA")
 
-    def _valid_only(self, snap: sim.Snapshot) -> sim.Snapshot:
+    def _valid_only(self, snap: Snapshot) -> Snapshot:
         """The snapshot less aircraft whose state is not a position on Earth (NaN, infinite, |lat| > 90 deg).
 
         BlueSky can produce them (its MVP divides by zero for two coincident aircraft; CRE takes any latitude),
@@ -379,7 +381,7 @@ class Host:
             los_pairs=tuple(p for p in snap.los_pairs if p[0] in kept and p[1] in kept),
             centre_lat_deg=centre[0], centre_lon_deg=centre[1])
 
-    def _warn_envelope(self, snap: sim.Snapshot, tick: Tick, actions: np.ndarray) -> None:
+    def _warn_envelope(self, snap: Snapshot, tick: Tick, actions: np.ndarray) -> None:
         """Say once per aircraft type that it cannot fly below its envelope (fixed-wing stall limits)."""
         wanted = tick.cas_mps + (actions - HOLD) * self.cfg.step_mps
         below = np.flatnonzero((tick.vmin_mps > 0.0) & (wanted < tick.vmin_mps - 1e-6))
@@ -393,11 +395,11 @@ class Host:
                            f"{tick.vmin_mps[k] / KT_TO_MPS:.0f} kt CAS in their performance model; they are "
                            "advised within their envelope (said once per type)")
 
-    def _known_desired(self, snap: sim.Snapshot) -> dict[str, float]:
-        c = self.controller
+    def _known_desired(self, snap: Snapshot) -> dict[str, float]:
+        c = self.tracker
         return {cs: c.desired(cs) for cs in snap.callsigns if c.known(cs)}
 
-    def _log(self, snap: sim.Snapshot, tick: Tick, actions, prior_desired: dict[str, float]) -> None:
+    def _log(self, snap: Snapshot, tick: Tick, actions, prior_desired: dict[str, float]) -> None:
         row_of = snap.index()
         kept = {cs: k for k, cs in enumerate(tick.callsigns)}
         act = actions.tolist() if actions is not None else None
@@ -493,10 +495,10 @@ class Host:
             return False, f"MARLSA DESIRED: {kt!r} is not a speed in kt. Usage: {HELP['DESIRED']}"
         if not (math.isfinite(value) and 0.0 <= value < 1000.0):
             return False, f"MARLSA DESIRED: {kt} kt is outside 0..1000 kt"
-        if self.controller.known(cs):
-            self.controller.set_desired(cs, value * KT_TO_MPS)
+        if self.tracker.known(cs):
+            self.tracker.set_desired(cs, value * KT_TO_MPS)
         elif cs in sim.current_callsigns():
-            self.controller.register(cs, value * KT_TO_MPS)
+            self.tracker.register(cs, value * KT_TO_MPS)
         else:
             return False, f"MARLSA DESIRED: no aircraft {cs} in the simulation"
         return True, f"MARLSA: desired CAS of {cs} set to {value:g} kt"
@@ -584,10 +586,10 @@ class Host:
     # --- helpers --------------------------------------------------------------------------------------
     def _reconfigure(self, **changes) -> None:
         self.cfg = replace(self.cfg, **changes)
-        self.controller.cfg = self.cfg
+        self.tracker.cfg = self.cfg
 
     def metrics_row(self) -> dict:
-        return self.controller.summary()
+        return self.tracker.summary()
 
     def _close_log(self) -> None:
         if self._log_file is not None:

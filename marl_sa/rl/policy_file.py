@@ -1,10 +1,10 @@
 """A checkpoint file read and checked without torch: its header, its JSON, the SHA-256 of its weights and their
 shapes, all from bytes. A process that only needs to know whether a policy will load (the evaluation's parent,
-before any BlueSky starts) asks `check_policy`; `marl_sa.checkpoint` loads through the same functions.
+before any BlueSky starts) asks `check_policy`; `marl_sa.rl.checkpoint` loads through the same functions.
 
 A policy ``PATH`` is ``PATH.safetensors`` (tensors) beside ``PATH.json`` (config, extra data and the SHA-256 of
 the tensor file); a training state is one ``PATH.safetensors`` whose safetensors metadata carries that header,
-with the SHA-256 of its tensor data. See `marl_sa.checkpoint` for how they are written.
+with the SHA-256 of its tensor data. See `marl_sa.rl.checkpoint` for how they are written.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 
 POLICY_FORMAT = "marl-sa-policy"
 STATE_FORMAT = "marl-sa-training-state"
@@ -169,7 +169,7 @@ def config_error(where: Path, why: object) -> CheckpointError:
 
 def checked_header(header, where: Path, name: str, fmt: str) -> dict:
     """The config (a dict) of a checkpoint header of format ``fmt``; raises CheckpointError saying what is wrong.
-    What the config holds is for `marl_sa.policy.PolicyConfig` to judge."""
+    What the config holds is for `marl_sa.rl.policy.PolicyConfig` to judge."""
     what = "policy checkpoint" if fmt == POLICY_FORMAT else "training state"
     if not isinstance(header, dict) or "format" not in header:
         raise CheckpointError(f"{where} is JSON but not a marl-sa checkpoint header (no 'format' key).")
@@ -265,7 +265,7 @@ TABLE_LAYERS_MAX = 1000  # far beyond the paper's 1 to 3: a config claiming more
 
 
 def expected_shapes(config: Mapping[str, Any]) -> dict[str, tuple[int, ...]] | None:
-    """The tensor shapes, by name, of `marl_sa.policy`'s network for ``config`` (a PolicyConfig as a dict), without
+    """The tensor shapes, by name, of `marl_sa.rl.policy`'s network for ``config`` (a PolicyConfig as a dict), without
     building it; None for a config it cannot read. tests/test_policy_file.py holds it to ``make_policy``'s."""
     try:
         kind, d, n_actions = config["kind"], config["d_model"], config["n_actions"]
@@ -328,7 +328,7 @@ def check_fit(config: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]]
 def check_policy(path: str | os.PathLike) -> dict:
     """The header of the policy checkpoint at ``path``, after every check that needs no torch: the files, the
     header and its JSON, the layout of the tensors, their SHA-256 and, for a config read here, their shapes.
-    Raises CheckpointError with what `marl_sa.checkpoint.load_policy` would say."""
+    Raises CheckpointError with what `marl_sa.rl.checkpoint.load_policy` would say."""
     checked = read_checked(path, POLICY_FORMAT)
     expected = expected_shapes(checked.header["config"])
     if expected is not None:

@@ -1,13 +1,13 @@
 """Per-second state extraction and advisory logic shared by the MARLSA plugin and the RL environment.
 
-Once per simulated second, for every aircraft in a :class:`marl_sa.sim.Snapshot`:
+Once per simulated second, for every aircraft in a :class:`marl_sa.core.snapshot.Snapshot`:
 accumulate the episode metrics, compute the reward (training), decide removals (NMAC, last waypoint
 passed, expected arrival + 20 min exceeded, and where switched on case (c)'s early termination of an
 aircraft stopped in loss of separation), and compute the paper's features for those that stay.
 Advisories map an action (0 decrease, 1 hold, 2 increase) to a CAS target.
 
 It is pure: it reads snapshots and returns decisions; the caller (plugin or environment) applies them
-through :mod:`marl_sa.sim`. Aircraft are keyed by callsign; rows are only valid within one snapshot.
+through :mod:`marl_sa.adapter.sim`. Aircraft are keyed by callsign; rows are only valid within one snapshot.
 """
 
 from __future__ import annotations
@@ -18,18 +18,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marl_sa import features, metrics
-from marl_sa.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
-from marl_sa.reward import RewardConfig, reward_of
-from marl_sa.sim import Snapshot
-from marl_sa.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core import features, metrics
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+from marl_sa.core.reward import RewardConfig, reward_of
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
 DECREASE, HOLD, INCREASE = 0, 1, 2
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
-    """What the controller removes, how far it looks, and the advisory step."""
+class EpisodeRules:
+    """What the episode tracker removes, how far it looks, and the advisory step."""
 
     step_mps: float = 5.0 * KT_TO_MPS  # the paper's -5 / 0 / +5 kt advisories
     eta_buffer_s: float = 20.0 * 60.0  # the paper's battery buffer beyond the expected arrival time
@@ -71,7 +71,7 @@ class Tick:
     intruders: np.ndarray  # (N, K, INTRUDER_DIM) float32
     mask: np.ndarray  # (N, K) bool, True = real intruder
     cas_mps: np.ndarray  # (N,)
-    desired_cas_mps: np.ndarray  # (N,); may be a read-only view of the controller's record: copy to change it
+    desired_cas_mps: np.ndarray  # (N,); may be a read-only view of the episode tracker's record: copy to change it
     vmin_mps: np.ndarray  # (N,)
     vmax_mps: np.ndarray  # (N,)
     removed: dict[str, str]
@@ -88,7 +88,7 @@ class _Record:
 
 @dataclass
 class _Rows:
-    """The records of one snapshot's rows, as arrays (see Controller._records_of)."""
+    """The records of one snapshot's rows, as arrays (see EpisodeTracker._records_of)."""
 
     callsigns: tuple[str, ...]
     records: list[_Record]
@@ -98,11 +98,11 @@ class _Rows:
     lnav_seen: np.ndarray  # (N,) bool; the records' own flags are behind until the cache is dropped
 
 
-class Controller:
+class EpisodeTracker:
     """Keeps each aircraft's desired speed and arrival deadline, and the episode metrics."""
 
-    def __init__(self, cfg: ControllerConfig | None = None):
-        self.cfg = cfg or ControllerConfig()
+    def __init__(self, cfg: EpisodeRules | None = None):
+        self.cfg = cfg or EpisodeRules()
         self.reset()
         m, r = self.metrics, self.cfg.reward
         self._h_min_m = min(m.h_pz_m, m.h_nmac_m, r.h_pz_m, r.h_nmac_m)
@@ -191,7 +191,7 @@ class Controller:
         ``route_remaining_m(callsign)`` gives the route length left for aircraft first seen without a
         deadline (the plugin's case: any .scn file); the deadline is then now + length / desired TAS +
         the buffer. Aircraft never registered get their current CAS as desired speed (the CAS they were
-        created with, since the controller sees every aircraft in its first second).
+        created with, since the episode tracker sees every aircraft in its first second).
         """
         cfg = self.cfg
         n = snap.n

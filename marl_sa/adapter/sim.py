@@ -29,8 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_sa import geo, resources
-from marl_sa.units import FT_TO_M, NM_TO_M
+from marl_sa import resources
+from marl_sa.core import geo
+from marl_sa.core.snapshot import Snapshot
+from marl_sa.core.units import FT_TO_M, NM_TO_M
 
 PLUGIN_DIR = resources.plugin_dir()
 DEFAULT_WORKDIR = Path(os.environ.get("MARL_SA_BLUESKY_DIR", Path.cwd() / ".bluesky"))
@@ -45,50 +47,13 @@ _shared = False  # a Simulation without ``hold`` was made in this process, or a 
 _messages: deque = deque(maxlen=1000)  # ECHO replies, captured in detached mode
 
 
-@dataclass(frozen=True)
-class Snapshot:
-    """The state of every aircraft at one instant; row k of every array is ``callsigns[k]``.
-
-    Row order is BlueSky's at this instant and shifts on every delete: key by callsign, never keep a row.
-    """
-
-    time_s: float
-    callsigns: tuple[str, ...]
-    actypes: tuple[str, ...]
-    lat_deg: np.ndarray  # (N,)
-    lon_deg: np.ndarray  # (N,)
-    pos_m: np.ndarray  # (N, 2) east, north relative to the sector centre
-    alt_m: np.ndarray  # (N,)
-    vel_mps: np.ndarray  # (N, 2) ground velocity east, north
-    heading_deg: np.ndarray  # (N,) compass heading, 0 = north, clockwise
-    cas_mps: np.ndarray  # (N,)
-    tas_mps: np.ndarray  # (N,)
-    vmin_mps: np.ndarray  # (N,) CAS envelope of the performance model
-    vmax_mps: np.ndarray  # (N,)
-    lnav: np.ndarray  # (N,) bool, lateral navigation along the route engaged
-    active_wp: np.ndarray  # (N,) int, index of the active waypoint (route progress)
-    n_wp: np.ndarray  # (N,) int, waypoints in the route
-    conf_pairs: tuple[tuple[str, str], ...]  # BlueSky's predicted conflicts (ASAS on), unordered
-    los_pairs: tuple[tuple[str, str], ...]  # BlueSky's current losses of separation (ASAS on)
-    centre_lat_deg: float
-    centre_lon_deg: float
-
-    @property
-    def n(self) -> int:
-        return len(self.callsigns)
-
-    def index(self) -> dict[str, int]:
-        """Callsign -> row, valid for this snapshot only."""
-        return {cs: k for k, cs in enumerate(self.callsigns)}
-
-
 class BlueSkyError(RuntimeError):
     """BlueSky refused a command or is not initialised; the message says what to do."""
 
 
 def _require():
     if _bs is None:
-        raise BlueSkyError("BlueSky is not initialised in this process: call marl_sa.sim.init() first")
+        raise BlueSkyError("BlueSky is not initialised in this process: call marl_sa.adapter.sim.init() first")
     return _bs
 
 
@@ -419,7 +384,7 @@ class Simulation:
         if _holder is not None:
             raise BlueSkyError(f"this process's BlueSky is held by {_holder}, and a process has one simulation: "
                                "close that first, or make this one in another process (several environments at "
-                               "once: marl_sa.vector.VectorEnv, one process each)")
+                               "once: marl_sa.envs.vector.VectorEnv, one process each)")
         if hold is not None and _shared:
             raise BlueSkyError(f"{hold} needs this process's BlueSky to itself, but another simulation was made "
                                "in this process before (a SeparationEnv?); make it in a fresh process")
@@ -468,9 +433,9 @@ class Simulation:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m marl_sa.sim --prepare-workdir DIR``: a BlueSky workdir that starts with MARLSA loaded."""
+    """``python -m marl_sa.adapter.sim --prepare-workdir DIR``: a BlueSky workdir that starts with MARLSA loaded."""
     parser = argparse.ArgumentParser(
-        prog="python -m marl_sa.sim",
+        prog="python -m marl_sa.adapter.sim",
         description="Prepare a BlueSky workdir whose plugins/ finds MARLSA and whose settings.cfg enables it, "
         "then run: bluesky --headless --workdir DIR --scenfile /absolute/path/to/file.scn",
     )

@@ -1,0 +1,1 @@
+"""The MARLSA plugin's host (advisor.py): what plugins/marlsa.py runs inside BlueSky."""
