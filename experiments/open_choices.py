@@ -42,6 +42,14 @@ ARMS: dict[str, list[str]] = {
     "recipe-sepclip": ["--value-norm", "true", "--num-minibatches", "128", "--critic-grad", "separate_clip"],
     "recipe-lrlinear": ["--value-norm", "true", "--num-minibatches", "128", "--lr-schedule", "linear"],
     "recipe-signed": ["--value-norm", "true", "--num-minibatches", "128", "--signed-speed-deviation"],
+    # The fourth round, on top of the recipe: the reward's weights and look-ahead, which the paper does not
+    # give. They set what a standoff costs to leave (probe_standoffs.py, results/standoffs/): passing
+    # through it is a long loss of separation, each second of which costs up to alpha_conflict + alpha_los.
+    "recipe-alpha05": ["--value-norm", "true", "--num-minibatches", "128", "--alpha-conflict", "0.5",
+                       "--alpha-los", "0.5"],
+    "recipe-alpha025": ["--value-norm", "true", "--num-minibatches", "128", "--alpha-conflict", "0.25",
+                        "--alpha-los", "0.25"],
+    "recipe-L60": ["--value-norm", "true", "--num-minibatches", "128", "--lookahead-s", "60"],
 }
 
 
