@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-core test-slow lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,11 +23,17 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# The tests that need no BlueSky (marked nobluesky by tests/conftest.py), with BlueSky made unimportable here and in
+# every subprocess: one that reaches it fails instead of starting it.
+test-core: $(STAMP)
+	PYTHONPATH=$(CURDIR)/tests/without_bluesky $(BIN)/python -m pytest -q -m 'nobluesky and not slow'
+
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 lint: $(STAMP)
 	$(BIN)/ruff check marl_sa plugins tests experiments
+	$(BIN)/mypy marl_sa/core marl_sa/rl
 
 clean:
 	rm -rf $(VENV) .bluesky .pytest_cache

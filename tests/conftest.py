@@ -148,3 +148,15 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# Tests that reach BlueSky: those that take its fixtures (directly or through another fixture), and those
+# marked ``bluesky``, which start it some other way (a SeparationEnv, a BlueSky evaluation in a subprocess).
+# Every other test is marked ``nobluesky``: `make test-core` runs them with BlueSky made unimportable.
+BLUESKY_FIXTURES = frozenset({"bluesky_workdir", "run_bluesky"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if not (BLUESKY_FIXTURES & set(getattr(item, "fixturenames", ())) or item.get_closest_marker("bluesky")):
+            item.add_marker(pytest.mark.nobluesky)

@@ -311,6 +311,7 @@ def check_invariants(out):
 EXPECTED_WARNING = "No agents present but not all possible_agents are terminated or truncated"
 
 
+@pytest.mark.bluesky
 def test_parallel_api_test_passes(cases):
     runs = section(cases, "api")
     for name, run in runs.items():
@@ -329,6 +330,7 @@ def last_step(out):
     return out["steps"][-1]
 
 
+@pytest.mark.bluesky
 def test_nmac_terminates_both_aircraft(cases):
     out = section(cases, "nmac")
     check_invariants(out)
@@ -348,6 +350,7 @@ def test_nmac_terminates_both_aircraft(cases):
     assert all(end["obs"][a]["ownship"] == [0.0, 0.0] and end["obs"][a]["n_mask"] == 0 for a in both)
 
 
+@pytest.mark.bluesky
 def test_arrival_terminates_and_lone_aircraft_sees_only_padding(cases):
     out = section(cases, "destination")
     check_invariants(out)
@@ -366,6 +369,7 @@ def test_arrival_terminates_and_lone_aircraft_sees_only_padding(cases):
     assert all(r > 0.99 for s in out["steps"][:-1] for r in s["rew"].values()), "alone at its desired speed"
 
 
+@pytest.mark.bluesky
 def test_eta_removal_terminates(cases):
     out = section(cases, "eta")
     check_invariants(out)
@@ -376,6 +380,7 @@ def test_eta_removal_terminates(cases):
     assert out["steps"][-2]["obs"]["AC000"]["ownship"][0] < 1.0, "it hovered"
 
 
+@pytest.mark.bluesky
 def test_time_limit_truncates_not_terminates(cases):
     out = section(cases, "truncation")
     check_invariants(out)
@@ -397,6 +402,7 @@ def test_time_limit_truncates_not_terminates(cases):
     assert episode["aircraft"] == 3 and episode["sim_time_s"] == pytest.approx(40.0)
 
 
+@pytest.mark.bluesky
 def test_spawn_waits_for_a_clear_entry(cases):
     out = section(cases, "spawn_clearance")
     assert out["problems"] == []
@@ -411,6 +417,7 @@ def test_spawn_waits_for_a_clear_entry(cases):
 # --- seeding ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.bluesky
 def test_reset_with_a_seed_replays_the_episode(cases):
     out = section(cases, "seeding")
     a, again = out["a"], out["again"]
@@ -425,6 +432,7 @@ def test_reset_with_a_seed_replays_the_episode(cases):
     assert out["second"] and "held by a SeparationEnv" in out["second"] and "VectorEnv" in out["second"]
 
 
+@pytest.mark.bluesky
 def test_a_plan_outside_possible_agents_is_refused(cases):
     errors = section(cases, "bad_plan")
     assert errors["unknown callsign"] and "XY123" in errors["unknown callsign"]
@@ -452,6 +460,7 @@ def test_config_is_checked_where_it_is_made():
         EnvConfig(plan=plan)
 
 
+@pytest.mark.bluesky
 def test_render_draws_the_episode_so_far_as_an_rgb_array(cases):
     out = section(cases, "render")
     assert out["mode"] == "rgb_array" and out["modes"] == ["rgb_array"]

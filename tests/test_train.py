@@ -33,6 +33,7 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.bluesky
 def test_two_update_smoke_run_writes_every_file(tmp_path):
     out = tmp_path / "run"
     # Its environment in a worker; the other runs here put it in the trainer's process (auto, with 1 env).

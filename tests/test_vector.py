@@ -155,6 +155,7 @@ def my_children() -> set[int]:
     return {p for p, (ppid, _) in process_table().items() if ppid == me}
 
 
+@pytest.mark.bluesky
 def test_batch_matches_single_envs_row_for_row(tmp_path, workdir):
     config = EnvConfig(max_episode_s=MAX_EPISODE_S)
     before = my_children()
@@ -217,6 +218,7 @@ def test_batch_matches_single_envs_row_for_row(tmp_path, workdir):
     assert not new_children(before)
 
 
+@pytest.mark.bluesky
 def test_killed_worker_raises_within_10_s_and_close_reaps(workdir):
     before = my_children()
     vec = VectorEnv(2, seed=7, workdir=workdir)
@@ -345,6 +347,7 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@pytest.mark.bluesky
 def test_idle_workers_block_after_their_spin(workdir):
     """Workers poll for the next command for SPIN_S only: through a pause of the parent (a PPO update) they
     sleep, so a second of waiting costs them next to no CPU."""

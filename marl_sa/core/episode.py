@@ -200,8 +200,8 @@ class EpisodeTracker:
 
         # Aircraft closer in altitude than every vertical limit (one flight level: all of our airspaces) are
         # vertically within each other's zones; no altitudes says the same and spares the (N, N) vertical work.
-        alt_m = snap.alt_m
-        if not n or float(alt_m.max() - alt_m.min()) < self._h_min_m:
+        alt_m: np.ndarray | None = snap.alt_m
+        if not n or float(snap.alt_m.max() - snap.alt_m.min()) < self._h_min_m:
             alt_m = None
         # The pairwise geometry and the speed deviation once for metrics, reward and features.
         pairs = metrics.pairwise(snap.pos_m, snap.vel_mps, alt_m)
@@ -243,6 +243,7 @@ class EpisodeTracker:
             self.metrics.record_removal(cs, cause)
             self._records.pop(cs, None)
 
+        keep: np.ndarray | slice
         if removed:
             keep = np.fromiter((cs not in removed for cs in snap.callsigns), dtype=bool, count=n)
             callsigns = tuple(cs for cs, k in zip(snap.callsigns, keep, strict=True) if k)

@@ -17,6 +17,7 @@ One implementation of the pair geometry (`_pair_features`) serves both `observe`
 from __future__ import annotations
 
 import functools
+from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
@@ -40,10 +41,11 @@ _SIN_TANGENTIAL = _two_rows(Intruder.SIN_BEARING, Intruder.V_TANGENTIAL_MPS)
 _COS_RADIAL = _two_rows(Intruder.COS_BEARING, Intruder.V_RADIAL_MPS)
 # The columns ownship_columns and _pair_features write: a column the spec adds without its computation here would
 # be left as np.empty found it, so it is refused at import.
-_COMPUTED = ({Ownship.CAS_MPS, Ownship.SPEED_DEVIATION_MPS},
+_COMPUTED: tuple[set[IntEnum], ...] = ({Ownship.CAS_MPS, Ownship.SPEED_DEVIATION_MPS},
              {Intruder.D_NMAC_M, Intruder.D_PZ_M, Intruder.LOS, Intruder.SIN_BEARING, Intruder.V_TANGENTIAL_MPS,
               Intruder.COS_BEARING, Intruder.V_RADIAL_MPS})
-for _computed, _group in zip(_COMPUTED, (Ownship, Intruder), strict=True):
+_GROUPS: tuple[type[IntEnum], ...] = (Ownship, Intruder)
+for _computed, _group in zip(_COMPUTED, _GROUPS, strict=True):
     if _computed != set(_group):
         raise RuntimeError(f"features computes the {_group.__name__} columns {sorted(c.name for c in _computed)}, "
                            f"not obs_spec's {[c.name for c in _group]}: add the new ones' computation here")
@@ -55,7 +57,8 @@ class IntruderBatch(NamedTuple):
     ownship: np.ndarray  # (N, OWNSHIP_DIM) float32: the ownship columns, m/s
     intruders: np.ndarray  # (N, K, INTRUDER_DIM) float32: the intruder columns, zeros where padded
     mask: np.ndarray  # (N, K) bool: True where a real intruder sits
-    index: np.ndarray  # (N, K) int64: the intruder's row j in the inputs, -1 where padded
+    # A field named like tuple.index, which mypy refuses in a NamedTuple; nothing calls tuple.index on these.
+    index: np.ndarray  # type: ignore[assignment]  # (N, K) int64: the intruder's row j in the inputs, -1 where padded
 
 
 def _as_per_aircraft(a, name: str, n: int) -> np.ndarray:
@@ -88,7 +91,7 @@ def ownship_columns(cas_mps: np.ndarray, deviation_mps: np.ndarray, dtype: type 
     # `PolicyConfig.signed_speed_deviation`), but with the absolute value alone a policy at 95 kt 15 kt off
     # cannot tell a desired 80 kt from 110 kt, so the observation carries the information and the
     # network's config decides what it uses.
-    own = np.empty((cas_mps.shape[0], OWNSHIP_DIM), dtype=dtype)
+    own: np.ndarray = np.empty((cas_mps.shape[0], OWNSHIP_DIM), dtype=dtype)
     own[:, Ownship.CAS_MPS] = cas_mps
     own[:, Ownship.SPEED_DEVIATION_MPS] = deviation_mps
     return own
@@ -120,7 +123,7 @@ def _pair_features(
     # Feature-major: each column is one contiguous write. At a few aircraft the calls, not the flops, cost,
     # so every product of the radial unit vector (ex, ey) with (sin phi, cos phi, dvx, dvy) is one call, and
     # the four projections are two: one of sums, one of differences, on strided rows of the products.
-    cols = np.empty((INTRUDER_DIM,) + d_m.shape, dtype=dtype)
+    cols: np.ndarray = np.empty((INTRUDER_DIM,) + d_m.shape, dtype=dtype)
     np.subtract(d_m, r_nmac_m, out=cols[Intruder.D_NMAC_M])
     np.subtract(d_m, r_pz_m, out=cols[Intruder.D_PZ_M])
     np.less_equal(d_m, r_pz_m, out=cols[Intruder.LOS])

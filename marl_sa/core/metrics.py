@@ -144,7 +144,10 @@ class PairGeometry:
 
     def __init__(self, rel: np.ndarray, dz_m: np.ndarray | None) -> None:
         self.n = rel.shape[1]
-        self.cols = self.self_flat = self._group_inputs = None  # the square form; see pairwise_groups
+        # None in the square form; see pairwise_groups
+        self.cols: np.ndarray | None = None
+        self.self_flat: np.ndarray | None = None
+        self._group_inputs: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None
         # (4, N, N) as [dx_m, dy_m, dvx_mps, dvy_mps], or (2, N, N) without velocities: state_j - state_i
         rel.flags.writeable = False
         self.rel = rel
@@ -195,6 +198,7 @@ class PairGeometry:
         """The geometry of the aircraft selected by ``keep`` (bool (N,) or row indices), same values."""
         idx = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else np.asarray(keep, dtype=np.int64)
         if self.cols is not None:  # the same subtractions on the kept aircraft: the same bits
+            assert self._group_inputs is not None  # set with cols, by _grouped
             state, alt, group = self._group_inputs
             return _grouped(state[:, idx], None if alt is None else alt[idx], group[idx])
         rows, cols = idx[:, None], idx[None, :]

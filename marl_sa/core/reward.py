@@ -72,6 +72,7 @@ def _entry_time_s(pairs: PairGeometry, r_pz_m: float, dz_m: np.ndarray | None, h
     """(N, N) s: when each pair horizontally outside r_pz_m and vertically within h_pz_m enters the circle,
     inf for the others (the pairs already inside included); with row_min, only each row's minimum (N,)."""
     rel, d2_m2, a = pairs.rel, pairs.d2_m2, pairs.dv2_m2ps2  # |p + v t|^2 = r^2  <=>  a t^2 + 2 b t + c = 0
+    assert a is not None  # the reward's geometry has velocities
     prod = rel[:2] * rel[2:]
     b = np.add(prod[0], prod[1])
     c = d2_m2 - r_pz_m * r_pz_m
@@ -202,7 +203,8 @@ def reward_of(pairs: PairGeometry, speed_deviation_mps: np.ndarray, span_mps, cf
         conflict_reward = -cfg.alpha_conflict * t_hat - cfg.alpha_los * d_hat
         speed_reward = np.where(in_conflict, conflict_reward, speed_reward)
     out = np.where(in_nmac, -cfg.nmac_penalty, speed_reward) if any_nmac and in_nmac.any() else speed_reward
-    return RewardOutput(out, in_conflict, in_los, in_nmac, min_tlos_s)
+    # numpy's stubs type ndarray.any(axis=...) as a scalar or an array; with an axis it is an array.
+    return RewardOutput(out, in_conflict, in_los, in_nmac, min_tlos_s)  # type: ignore[arg-type]
 
 
 def _speed_proximity(deviation_mps: np.ndarray, span_mps: np.ndarray) -> np.ndarray:

@@ -115,6 +115,9 @@ class ActorCritic(nn.Module):
     # True while the PPO update trains the critic on a detached encoder output (PPOConfig.critic_grad
     # "detach"): the values are the same numbers, only the value loss no longer reaches the encoder.
     detach_critic: bool = False
+    # Buffers (register_buffer below), declared for the type checker.
+    ownship_scale: torch.Tensor
+    intruder_scale: torch.Tensor
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -364,7 +367,8 @@ class TransformerPolicy(ActorCritic):
         base = self.base_token.expand(batch, -1)
         cls = self.cls_norm(F.gelu(self.cls_proj(torch.cat([base, self.scale_ownship(ownship)], dim=-1))))
         seg = real // max(n_slots, 1)
-        return self.policy_head(self.encoder[0].cls_output(cls, self._folded_token_kv(intr), seg))
+        first: EncoderLayer = self.encoder[0]  # type: ignore[assignment]  # nn.ModuleList's items are typed Module
+        return self.policy_head(first.cls_output(cls, self._folded_token_kv(intr), seg))
 
     def _folded_token_kv(self, intr: torch.Tensor) -> torch.Tensor:
         """The first layer's key/value projections [N, 2d] of intruder features [N, INTRUDER_DIM] (unscaled),
@@ -386,7 +390,8 @@ class TransformerPolicy(ActorCritic):
         of the weights they come from: acting calls this every second, and the weights change only when an
         optimiser step or a load writes them (which bumps their tensors' versions, the cache's key)."""
         d = self.cfg.d_model
-        norm, layer = self.intruder_norm, self.encoder[0]
+        norm = self.intruder_norm
+        layer: EncoderLayer = self.encoder[0]  # type: ignore[assignment]  # nn.ModuleList's items are typed Module
         sources = (self.intruder_proj.weight, self.intruder_proj.bias, self.intruder_scale, norm.weight,
                    norm.bias, layer.attn_in.weight, layer.attn_in.bias)
         key = tuple((t.data_ptr(), t._version, t.device) for t in sources)

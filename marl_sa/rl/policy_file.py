@@ -202,7 +202,7 @@ def read_checked(path: str | os.PathLike, fmt: str) -> CheckedFile:
     except FileNotFoundError:
         data = None
     meta = safetensors_metadata(data) if data is not None else None
-    if meta is None or "header" not in meta:
+    if data is None or meta is None or "header" not in meta:
         return _read_pair(path, fmt, data)
     try:
         header = json.loads(meta["header"])
@@ -237,6 +237,7 @@ def _read_pair(path: str | os.PathLike, fmt: str, data: bytes | None) -> Checked
             f"{json_path} is not valid JSON ({err}): the file is damaged. Restore it, or {TRAIN_HINT}."
         ) from err
     checked_header(header, json_path, name, fmt)
+    assert data is not None  # weights_path exists: the loop above raised otherwise
     shapes = tensor_shapes(data, weights_path)
     digest = sha256(data)
     if header.get("weights_sha256") != digest:

@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
 from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
+
+if TYPE_CHECKING:
+    from marl_sa.rl.policy import ActorCritic
 
 CRITIC_GRADS = ("shared", "separate_clip", "detach")
 LR_SCHEDULES = ("constant", "linear")
@@ -312,7 +315,7 @@ def _minibatches(n_intruders: torch.Tensor, cfg: PPOConfig, generator: torch.Gen
 
 
 def ppo_update(
-    model: nn.Module,
+    model: ActorCritic,
     optimizer: torch.optim.Optimizer,
     batch: RolloutBatch,
     cfg: PPOConfig,
@@ -413,10 +416,10 @@ def _separately_clipped(params: list[nn.Parameter], policy_part: torch.Tensor, v
                         max_norm: float, stats: dict[str, torch.Tensor]) -> torch.Tensor:
     """Set each parameter's .grad to the actor part's gradient plus the critic part's, each scaled to a
     global norm of at most max_norm; records both pre-clip norms in stats; returns their sum's norm."""
-    g_pi = torch.autograd.grad(policy_part, params, retain_graph=True, allow_unused=True)
-    g_v = torch.autograd.grad(value_part, params, allow_unused=True)
-    g_pi = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_pi, strict=True)]
-    g_v = [torch.zeros_like(p) if g is None else g for p, g in zip(params, g_v, strict=True)]
+    grads_pi = torch.autograd.grad(policy_part, params, retain_graph=True, allow_unused=True)
+    grads_v = torch.autograd.grad(value_part, params, allow_unused=True)
+    g_pi = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads_pi, strict=True)]
+    g_v = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads_v, strict=True)]
     norms = []
     for grads in (g_pi, g_v):
         norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))

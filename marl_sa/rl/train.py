@@ -38,7 +38,7 @@ from marl_sa.core.episode import EpisodeRules
 from marl_sa.core.metrics import HOVER_CAS_MPS, adherent
 from marl_sa.core.obs_spec import INTRUDER_DIM, Intruder, Ownship
 from marl_sa.core.reward import DEFAULT_REWARD_CONFIG
-from marl_sa.envs.types import EnvConfig, WorkerError
+from marl_sa.envs.types import Batch, EnvConfig, WorkerError
 from marl_sa.rl import checkpoint
 from marl_sa.rl.policy import DEVICES, KINDS, PolicyConfig, act_on_logits, compile_encoder, make_policy, resolve_device
 from marl_sa.rl.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
@@ -519,7 +519,7 @@ def make_vector_env(args: Args, seed: int):
 
 
 def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list,
-            vnorm: ValueNormalizer | None = None) -> object:
+            vnorm: ValueNormalizer | None = None) -> Batch:
     """Step `vec` for `horizon` seconds; the values stored are V in return units (`vnorm` denormalises the
     value head's output when the run normalises its value targets)."""
     for _ in range(horizon):
@@ -551,7 +551,8 @@ def final_values(model, batch, vnorm: ValueNormalizer | None = None) -> np.ndarr
 def _on_device(batch, model) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A vector env batch's (ownship, intruders, mask) as tensors on `model`'s device."""
     device = next(model.parameters()).device
-    return tuple(torch.from_numpy(x).to(device) for x in (batch.ownship, batch.intruders, batch.mask))
+    ownship, intruders, mask = (torch.from_numpy(x).to(device) for x in (batch.ownship, batch.intruders, batch.mask))
+    return ownship, intruders, mask
 
 
 def normalized_targets(batch: RolloutBatch, vnorm: ValueNormalizer) -> RolloutBatch:
@@ -656,7 +657,8 @@ def train(args: Args) -> Path:
                    dynamic_ncols=True)
         for update in bar:
             t0 = time.perf_counter()
-            rollout, episodes = Rollout(), []
+            rollout = Rollout()
+            episodes: list[dict] = []
             model.eval()
             batch = collect(vec, batch, model, args.horizon, rollout, episodes, vnorm)
             rb, stats = rollout.build(
@@ -779,7 +781,7 @@ def _rows_of_updates(lines: list[str], last: int) -> list[dict]:
 
 def _ranges(numbers: list[int]) -> str:
     """Sorted integers as "3, 7-9"."""
-    spans = []
+    spans: list[list[int]] = []
     for n in numbers:
         if spans and n == spans[-1][1] + 1:
             spans[-1][1] = n
