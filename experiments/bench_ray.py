@@ -30,7 +30,8 @@ import numpy as np
 from marl_sa.envs.fastsim import FastVectorEnv
 from marl_sa.envs.types import EnvConfig
 from marl_sa.envs.vector import VectorEnv
-from marl_sa.evaluation import evaluate as E
+from marl_sa.evaluation import cli as E
+from marl_sa.evaluation import results as RESULTS
 from marl_sa.scenarios import write_set
 
 
@@ -51,7 +52,7 @@ def evaluate_rate(files: list[str], out: Path, workers: int, time_limit_s: float
         wall_s = time.perf_counter() - t0
     finally:
         E.run_batch = pool
-    rows = E.read_rows(out / "episodes.csv")
+    rows = RESULTS.read_rows(out / "episodes.csv")
     if code != E.EXIT_OK or len(rows) != len(files):
         raise SystemExit(f"evaluation into {out} ended with code {code} and {len(rows)} rows of {len(files)}")
     return len(files) / wall_s

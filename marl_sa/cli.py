@@ -15,7 +15,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-TOOLS = {"train": "marl_sa.rl.train", "evaluate": "marl_sa.evaluation.evaluate", "scenarios": "marl_sa.scenarios",
+TOOLS = {"train": "marl_sa.rl.train", "evaluate": "marl_sa.evaluation.cli", "scenarios": "marl_sa.scenarios",
          "plots": "marl_sa.plots", "bluesky-workdir": "marl_sa.adapter.sim", "demo": "marl_sa.demo",
          "checkpoint": "marl_sa.rl.checkpoint", "verify": "marl_sa.evaluation.verify"}
 

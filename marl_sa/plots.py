@@ -38,16 +38,13 @@ from marl_sa.core import airspace, geo  # noqa: E402
 from marl_sa.core.metrics import separation_masks  # noqa: E402
 from marl_sa.core.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
+from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError  # noqa: E402
 
-EXIT_OK, EXIT_USAGE = 0, 2
+EXIT_OK = 0  # and EXIT_USAGE (2), marl_sa.usage's
 EMA_ALPHA = 0.05  # the paper's smoothing of its training curves
 PAPER_ROLLOUT = (8, 4096)  # environments x seconds per update, the trainer's defaults
 GIF_FRAMES = 120
 GIF_TRAIL_S = 300.0
-
-
-class UsageError(Exception):
-    """Bad input: one line on stderr, exit code 2."""
 
 
 # ------------------------------------------------------------------------------------------ episode
@@ -563,15 +560,10 @@ class _quiet_nan_warnings:
 # ---------------------------------------------------------------------------------------------- CLI
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _OneLineParser(prog="python -m marl_sa.plots", description=__doc__,
+    p = OneLineParser(prog="python -m marl_sa.plots", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     e = sub.add_parser("episode", help="one replayed episode, top-down (PNG, optionally GIF)")
     e.add_argument("dir", type=Path, help="an evaluation folder (python -m marl_sa.evaluate --out)")
     e.add_argument("scenario", help="the scenario's name (file name without .scn)")

@@ -14,26 +14,15 @@ import tempfile
 from pathlib import Path
 
 from marl_sa.core.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
+from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError
 
-EXIT_USAGE = 2
 # The paper scores 1000 episodes per case; 100 times that is more than any run needs (its size on disk:
 # docs/performance.md). A mistyped count beyond it would fill the disk, one file at a time, unannounced.
 MAX_EPISODES = 100_000
 
 
-class UsageError(Exception):
-    """A bad argument: reported as one line on stderr, exit code 2."""
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse, but an error is one line on stderr (what was wrong, where to look), exit code 2."""
-
-    def error(self, message: str):
-        self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(
+    parser = OneLineParser(
         prog="python -m marl_sa.scenarios",
         description=__doc__.split("\n\n")[0],
         epilog=f"Generator version {GENERATOR_VERSION}. Files hold no simulator settings (DT, ASAS, ...).",

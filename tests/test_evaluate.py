@@ -27,9 +27,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from marl_sa import usage as USAGE
 from marl_sa.core.geo import enu_to_latlon
 from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M, R_NMAC_M, R_PZ_M
-from marl_sa.evaluation import evaluate as E
+from marl_sa.evaluation import cli as E
+from marl_sa.evaluation import pool as POOL
+from marl_sa.evaluation import results as RESULTS
+from marl_sa.evaluation import runner as RUNNER
+from marl_sa.evaluation import scn as SCN
+from marl_sa.evaluation import tables as TABLES
 from marl_sa.procs import clip
 
 from .conftest import REPO
@@ -127,7 +133,7 @@ def batch(tmp_path_factory, bluesky_workdir):
         code = E.evaluate(cli_args(policy=["none", "mvp"], scenarios=[str(scen)], out=out, workers=2,
                                    bluesky_dir=bluesky_workdir))
     wall_s = time.perf_counter() - t0
-    rows = {(r["policy"], r["scenario"]): r for r in E.read_rows(out / "episodes.csv")}
+    rows = {(r["policy"], r["scenario"]): r for r in RESULTS.read_rows(out / "episodes.csv")}
     return dict(code=code, out=out, scen=scen, rows=rows, wall_s=wall_s, console=console.getvalue())
 
 
@@ -149,7 +155,7 @@ def test_every_row_is_written_and_the_good_files_are_ok(batch):
             assert row(batch, policy, name)["status"] == "ok", row(batch, policy, name)
             assert row(batch, policy, name)["ended"] == "all_gone"
     with open(batch["out"] / "episodes.csv", newline="") as f:
-        assert tuple(next(csv.reader(f))) == E.COLUMNS
+        assert tuple(next(csv.reader(f))) == RESULTS.COLUMNS
     print(f"\nbatch of {len(batch['rows'])} episodes, 2 workers: {batch['wall_s']:.1f} s wall")
 
 
@@ -185,7 +191,7 @@ def test_crossing_metrics_equal_the_hand_count(batch):
 def test_a_reused_bluesky_gives_the_same_numbers(batch):
     for policy in ("none", "mvp"):
         a, b = row(batch, policy, "headon"), row(batch, policy, "headon_again")
-        for c in E.METRIC_COLUMNS:
+        for c in RESULTS.METRIC_COLUMNS:
             assert a[c] == b[c], (policy, c)
 
 
@@ -247,32 +253,32 @@ def test_a_callsign_created_twice_fails_at_the_line_of_the_second(batch):
 
 def test_repeats_are_dropped_in_one_pass():
     block = flight("D1", 0, [(0, 0), (3, 0)])
-    commands, problems = E.parse_scn("\n".join(block * 20000))  # 80,000 lines
+    commands, problems = SCN.parse_scn("\n".join(block * 20000))  # 80,000 lines
     assert not problems
-    kept, refused, notes = E.drop_repeats(commands)
+    kept, refused, notes = SCN.drop_repeats(commands)
     assert [c.text for c in kept] == [c.text for c in commands[:4]]
     assert refused == [f"line 5: {clip(block[0][12:], 60)!r} creates D1 again at the time of line 1: BlueSky "
                        "refuses it (already exists) (19998 more such lines)"]
     assert notes[0].startswith("line 6: 'ADDWPT D1 ") and notes[0].endswith("(59996 more such lines)")
     # A callsign created again after a DEL, or later, is a new aircraft: BlueSky takes it.
-    again = E.parse_scn("\n".join([block[0], "00:00:00.00>DEL D1", block[0], block[0].replace("00:00:00.00>",
+    again = SCN.parse_scn("\n".join([block[0], "00:00:00.00>DEL D1", block[0], block[0].replace("00:00:00.00>",
                                                                                              "00:00:09.00>")]))[0]
-    kept, refused, _ = E.drop_repeats(again)
+    kept, refused, _ = SCN.drop_repeats(again)
     assert len(kept) == 4 and not refused
 
 
 def test_a_files_own_resolution_is_switched_off_except_under_mvp(tmp_path):
     own = tmp_path / "own.scn"
     own.write_text("00:00:00.00>ASAS ON;RESO MVP\n00:00:00.00>CRE A EC35 0 0 90 1500 100\n")
-    s = E.load_scenario(own)
+    s = SCN.load_scenario(own)
     for policy, kept in (("none", False), ("mvp", True)):
-        job = E._scenario_job(E.Policy(policy, policy), s, cli_args(policy=[policy], scenarios=[str(own)]), False,
+        job = E._scenario_job(RESULTS.Policy(policy, policy), s, cli_args(policy=[policy], scenarios=[str(own)]), False,
                               tmp_path)
         texts = [t for _, _, t in job["commands"]]
         assert texts == (["ASAS ON;RESO MVP", "CRE A EC35 0 0 90 1500 100"] if kept else
                          ["ASAS ON;RESO MVP", "RESO OFF", "CRE A EC35 0 0 90 1500 100"])
         assert bool(job["file_warnings"]) is not kept
-    on = E._scenario_job(E.Policy("none", "none"), s, cli_args(policy=["none"], scenarios=[str(own)],
+    on = E._scenario_job(RESULTS.Policy("none", "none"), s, cli_args(policy=["none"], scenarios=[str(own)],
                                                                file_reso="on"), False, tmp_path)
     assert [t for _, _, t in on["commands"]] == ["ASAS ON;RESO MVP", "CRE A EC35 0 0 90 1500 100"]
 
@@ -287,7 +293,7 @@ def test_tracks_are_written_per_policy(batch):
 
 
 def recompute_summary(rows: list[dict]) -> dict:
-    """The table from episodes.csv, independently of marl_sa.evaluation.evaluate:
+    """The table from episodes.csv, independently of marl_sa.evaluation.tables:
     {(case, bin, policy, metric): (mean, std)}."""
     def bin_of(case, density):
         edges = (3, 6) if case == "c" else (5, 10)
@@ -330,7 +336,7 @@ def check_summary_csv(out: Path, rows: list[dict]) -> int:
 
 
 def test_summary_of_the_batch_agrees_with_episodes(batch):
-    rows = E.read_rows(batch["out"] / "episodes.csv")
+    rows = RESULTS.read_rows(batch["out"] / "episodes.csv")
     check_summary_csv(batch["out"], rows)
     md = (batch["out"] / "summary.md").read_text()
     assert "| Other | ≤5 | 8/7 |" in md  # ok files of none / of mvp (coincident fails under mvp), density <= 2
@@ -344,15 +350,16 @@ def test_summary_bins_and_means_agree_on_every_bin(tmp_path):
     for k in range(120):
         case = ("training", "a", "b", "c", "")[k % 5]
         for policy in ("none", "mvp", "tf-1"):
-            r = {c: "" for c in E.COLUMNS}
+            r = {c: "" for c in RESULTS.COLUMNS}
             r.update(policy=policy, scenario=f"s{k}", case=case, status="ok" if k % 17 else "failed: x",
                      density=str(int(rng.integers(1, 21))), nmacs=str(int(rng.integers(0, 3))),
                      los_time_s=f"{rng.uniform(0, 5000):.1f}", speed_adherence=f"{rng.uniform():.4f}")
             rows.append(r)
-    E.write_summary(tmp_path, rows)
+    TABLES.write_summary(tmp_path, rows)
     assert check_summary_csv(tmp_path, rows) > 100
-    assert E.density_bin("c", 3) == "<=3" and E.density_bin("c", 4) == "4-6" and E.density_bin("c", 7) == "7+"
-    assert E.density_bin("a", 5) == "<=5" and E.density_bin("a", 10) == "6-10" and E.density_bin("a", 11) == "11+"
+    bin_of = TABLES.density_bin
+    assert bin_of("c", 3) == "<=3" and bin_of("c", 4) == "4-6" and bin_of("c", 7) == "7+"
+    assert bin_of("a", 5) == "<=5" and bin_of("a", 10) == "6-10" and bin_of("a", 11) == "11+"
     text = (tmp_path / "summary.md").read_text()
     table = [ln for ln in text.splitlines() if ln.startswith("| ")]
     assert table[0].startswith("| Environment | Density | Episodes | none NMACs | none Speed Adher.")
@@ -380,17 +387,17 @@ def test_resume_skips_what_is_done(batch, tmp_path, bluesky_workdir):
     assert code == E.EXIT_FAILED  # the batch's failed rows are still in the folder
     after = (out / "episodes.csv").read_text()
     assert after.startswith(before)
-    new = list(csv.DictReader(after[len(before):].splitlines(), fieldnames=E.COLUMNS))
+    new = list(csv.DictReader(after[len(before):].splitlines(), fieldnames=RESULTS.COLUMNS))
     assert [(r["policy"], r["scenario"]) for r in new] == [("none", "crossing_later")]
     assert new[0]["los_time_s"] == row(batch, "none", "crossing")["los_time_s"]
-    check_summary_csv(out, E.read_rows(out / "episodes.csv"))
+    check_summary_csv(out, RESULTS.read_rows(out / "episodes.csv"))
 
 
 def test_a_torn_last_row_is_dropped_on_resume(tmp_path):
     path = tmp_path / "episodes.csv"
-    path.write_text(",".join(E.COLUMNS) + "\n" + ",".join(["none", "", "s1"] + [""] * (len(E.COLUMNS) - 3))
+    path.write_text(",".join(RESULTS.COLUMNS) + "\n" + ",".join(["none", "", "s1"] + [""] * (len(RESULTS.COLUMNS) - 3))
                     + "\nnone,,s2,a")
-    rows, f = E._open_rows(path, retry_failed=False)
+    rows, f = RESULTS.open_rows(path, retry_failed=False)
     f.close()
     assert [r["scenario"] for r in rows] == ["s1"]
     assert path.read_text().endswith("\n") and "s2" not in path.read_text()
@@ -406,7 +413,7 @@ def test_missing_checkpoint_fails_fast_with_one_line(tmp_path):
     t0 = time.perf_counter()
     proc = run_cli("--policy", "none", str(tmp_path / "nope.safetensors"), "--scenarios", str(tmp_path),
                    "--out", str(tmp_path / "out"))
-    assert proc.returncode == E.EXIT_USAGE
+    assert proc.returncode == USAGE.EXIT_USAGE
     assert proc.stderr.count("\n") == 1 and "no checkpoint at" in proc.stderr
     assert not (tmp_path / "out").exists()
     assert time.perf_counter() - t0 < 15.0  # no BlueSky was started
@@ -414,7 +421,7 @@ def test_missing_checkpoint_fails_fast_with_one_line(tmp_path):
 
 PARENT_CHECK = r'''
 import contextlib, io, json, sys, time
-from marl_sa.evaluation import evaluate as E
+from marl_sa.evaluation import cli as E
 args = json.loads(sys.argv[1])
 E.check_policy_files(E.resolve_policies(["none", args["good"]]))
 said = {}
@@ -444,7 +451,7 @@ def test_a_policy_bluesky_cannot_load_is_refused_in_the_parent_without_torch(tmp
     assert result["torch"] is False
     for name, path in bad:
         code, err, wall_s = result["said"][name]
-        assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1, (name, err)
+        assert code == USAGE.EXIT_USAGE and len(err.strip().splitlines()) == 1, (name, err)
         assert err.startswith(f"error: --policy {name}: ") and SAYS[name] in err, (name, err)
         assert str(Path(path).parent) in err, (name, err)  # it names the file
         assert wall_s < 1.0, (name, wall_s)
@@ -477,7 +484,7 @@ def test_cli_cases_shortcut_time_limit_a_network_and_a_broken_policy(tmp_path, b
     assert "must be divisible by heads (5)" in said and "keeping policy" not in said
     assert said.rstrip().endswith("Restore it or retrain."), said  # the hint whole, not clipped
     assert (out / "scenarios" / "c_3_0.scn").exists()
-    rows = {(r["policy"], r["scenario"]): r for r in E.read_rows(out / "episodes.csv")}
+    rows = {(r["policy"], r["scenario"]): r for r in RESULTS.read_rows(out / "episodes.csv")}
     assert sorted(rows) == [(p, s) for p in ("none", "transformer-1-s0") for s in ("c_3_0", "loiter")]
     c = rows[("none", "c_3_0")]
     assert (c["case"], c["seed"], c["index"]) == ("c", "3", "0")
@@ -502,22 +509,22 @@ def test_policy_tags_and_scenario_discovery(tmp_path):
     assert [p.tag for p in ps] == ["none", "transformer-1-s0", "best"]
     assert ps[2].spec == str((run / "policy.safetensors").resolve())
     assert E.resolve_checkpoint(str(run / "policy")) == (run / "policy.safetensors").resolve()
-    with pytest.raises(E.UsageError, match="both be called"):
+    with pytest.raises(USAGE.UsageError, match="both be called"):
         E.resolve_policies(["none", "none"])
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     for d in ("a", "b"):
         (tmp_path / d / "x_1.scn").write_text("00:00:00.00>ECHO hi\n")
     (tmp_path / "a" / "UPPER.SCN").write_text("00:00:00.00>ECHO hi\n")
-    assert {p.name for p in E.find_scenarios([str(tmp_path / "a")])} == {"x_1.scn", "UPPER.SCN"}
-    with pytest.raises(E.UsageError, match="both called 'x_1'"):
-        E.find_scenarios([str(tmp_path / "a"), str(tmp_path / "b" / "*.scn")])
+    assert {p.name for p in SCN.find_scenarios([str(tmp_path / "a")])} == {"x_1.scn", "UPPER.SCN"}
+    with pytest.raises(USAGE.UsageError, match="both called 'x_1'"):
+        SCN.find_scenarios([str(tmp_path / "a"), str(tmp_path / "b" / "*.scn")])
 
 
 def test_parse_scn_reads_as_bluesky_does():
     text = ("# comment\n00:00:10.00>B 1\n\n00:00:05.00>A 1 # trailing comment\r0:01:00.5>C \\\n  continued here\n"
             "short\nno stamp here at all\n")
-    commands, problems = E.parse_scn(text)
+    commands, problems = SCN.parse_scn(text)
     assert [(c.time_s, c.text, c.line_no) for c in commands] == [(5.0, "A 1", 4), (10.0, "B 1", 2),
                                                                  (60.5, "C continued here", 5)]
     assert problems == ["line 8: no time stamp HH:MM:SS.ss> in 'no stamp here at all'"]
@@ -529,20 +536,20 @@ def test_generated_files_know_their_origin_and_time_limit(tmp_path):
     plan = airspace.plan_episode("a", 0, 3)
     path = tmp_path / airspace.scn_filename("a", 0, 3)
     path.write_text(airspace.to_scn(plan))
-    s = E.load_scenario(path)
+    s = SCN.load_scenario(path)
     assert (s.case, s.seed, s.index) == ("a", 0, 3)
-    assert E.time_limit_s(s, None) == math.ceil(airspace.expected_duration_s(plan) + 25 * 60)
+    assert SCN.time_limit_s(s, None) == math.ceil(airspace.expected_duration_s(plan) + 25 * 60)
     renamed = tmp_path / "b_7_2.scn"
     renamed.write_text("00:00:00.00>ECHO hi\n")
-    s = E.load_scenario(renamed)
-    assert (s.case, s.seed, s.index) == ("b", 7, 2) and E.time_limit_s(s, None) == E.DEFAULT_TIME_LIMIT_S
+    s = SCN.load_scenario(renamed)
+    assert (s.case, s.seed, s.index) == ("b", 7, 2) and SCN.time_limit_s(s, None) == SCN.DEFAULT_TIME_LIMIT_S
 
 
 def test_merge_puts_folders_side_by_side(batch, tmp_path):
     out = tmp_path / "merged"
     code = E.main(["merge", str(batch["out"]), str(batch["out"]), "--out", str(out), "--rename", "mvp=MVP"])
     assert code == E.EXIT_OK
-    rows = E.read_rows(out / "episodes.csv")
+    rows = RESULTS.read_rows(out / "episodes.csv")
     assert len(rows) == 2 * len(batch["rows"])
     assert {r["policy"] for r in rows} == {"none", "MVP"}
     check_summary_csv(out, rows)
@@ -559,12 +566,12 @@ def test_ctrl_c_leaves_a_valid_episodes_csv(tmp_path, bluesky_workdir):
                              "--bluesky-dir", str(bluesky_workdir)], env=env, cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(E.read_rows(out / "episodes.csv")) < 1:
+    while time.monotonic() < deadline and len(RESULTS.read_rows(out / "episodes.csv")) < 1:
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == E.EXIT_INTERRUPTED, err
-    rows = E.read_rows(out / "episodes.csv")
+    rows = RESULTS.read_rows(out / "episodes.csv")
     assert 1 <= len(rows) < 6 and all(r["status"] == "ok" for r in rows)
     assert (out / "summary.csv").exists()
     check_summary_csv(out, rows)
@@ -587,10 +594,10 @@ def test_files_that_set_up_bluesky_resolution_get_a_bluesky_of_their_own(tmp_pat
     plain = tmp_path / "plain.scn"
     plain.write_text("00:00:00.00>CRE A EC35 0 0 90 1500 100\n")
     args = cli_args(policy=["none"], scenarios=[str(tmp_path)])
-    none = E.Policy("none", "none")
-    jobs = {p.stem: E._scenario_job(none, E.load_scenario(p), args, False, tmp_path) for p in (own, plain)}
+    none = RESULTS.Policy("none", "none")
+    jobs = {p.stem: E._scenario_job(none, SCN.load_scenario(p), args, False, tmp_path) for p in (own, plain)}
     assert jobs["own"]["fresh"] and not jobs["plain"]["fresh"]
-    fresh, used, alone = (E._Worker(k, None, None) for k in range(3))
+    fresh, used, alone = (POOL.Worker(k, None, None) for k in range(3))
     used.episodes = 1
     alone.episodes, alone.ran_alone = 1, True
     assert fresh.fits(jobs["own"]) and fresh.fits(jobs["plain"])
@@ -633,8 +640,8 @@ def crash_and_hang_batch(tmp_path, monkeypatch):
     (scen / "a_crash.scn").write_text("00:00:05.00>CRASH\n")
     (scen / "b_hang.scn").write_text("00:00:05.00>HANG\n")
     write_scenarios(scen, ["headon"])
-    monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 20.0)
-    monkeypatch.setattr(E, "PROGRESS_S", 0.0)
+    monkeypatch.setattr(POOL, "WALL_GUARD_BASE_S", 20.0)
+    monkeypatch.setattr(RUNNER, "PROGRESS_S", 0.0)
     return cli_args(policy=["none"], scenarios=[str(scen / n) for n in ("a_crash.scn", "b_hang.scn", "headon.scn")],
                     out=tmp_path / "out", workers=1, plugins="TESTFAULTS", bluesky_dir=workdir, time_limit=60)
 
@@ -643,7 +650,7 @@ def crash_and_hang_batch(tmp_path, monkeypatch):
 def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_path, monkeypatch):
     code = E.evaluate(crash_and_hang_batch(tmp_path, monkeypatch))
     assert code == E.EXIT_FAILED
-    rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
+    rows = {r["scenario"]: r for r in RESULTS.read_rows(tmp_path / "out" / "episodes.csv")}
     assert rows["a_crash"]["status"].startswith("failed: the worker process died (exit code 3)")
     assert rows["b_hang"]["status"].startswith("failed: hung: its simulated time did not advance for 2")
     assert rows["b_hang"]["status"].endswith("(simulated 5 of 60 s when last heard of)")
@@ -684,13 +691,13 @@ def test_a_slow_but_advancing_worker_is_not_hung(tmp_path, monkeypatch):
     scen = tmp_path / "scn"
     scen.mkdir()
     (scen / "slow.scn").write_text("00:00:00.00>SLOW\n" + "\n".join(flight("S1", 0, [(0, 0), (30, 0)])) + "\n")
-    monkeypatch.setattr(E, "WALL_GUARD_BASE_S", 1.5)
-    monkeypatch.setattr(E, "PROGRESS_S", 0.3)
+    monkeypatch.setattr(POOL, "WALL_GUARD_BASE_S", 1.5)
+    monkeypatch.setattr(RUNNER, "PROGRESS_S", 0.3)
     code = E.evaluate(cli_args(policy=["none"], scenarios=[str(scen)], out=tmp_path / "out", workers=1,
                                plugins="TESTSLOW", bluesky_dir=workdir, time_limit=30))
-    rows = E.read_rows(tmp_path / "out" / "episodes.csv")
+    rows = RESULTS.read_rows(tmp_path / "out" / "episodes.csv")
     assert code == E.EXIT_OK and rows[0]["status"] == "ok", rows[0]["status"]
-    assert rows[0]["ended"] == "time_limit" and float(rows[0]["wall_s"]) > 3 * E.WALL_GUARD_BASE_S
+    assert rows[0]["ended"] == "time_limit" and float(rows[0]["wall_s"]) > 3 * POOL.WALL_GUARD_BASE_S
 
 
 
@@ -757,7 +764,7 @@ def test_none_is_none_on_a_file_that_switches_mvp_on(tmp_path, bluesky_workdir):
         out = tmp_path / file_reso
         E.evaluate(cli_args(policy=["none"], scenarios=[str(scen)], out=out, workers=1, bluesky_dir=bluesky_workdir,
                             file_reso=file_reso))
-        rows[file_reso] = {r["scenario"]: r for r in E.read_rows(out / "episodes.csv")}
+        rows[file_reso] = {r["scenario"]: r for r in RESULTS.read_rows(out / "episodes.csv")}
     off, on = rows["off"]["merge_reso"], rows["on"]["merge_reso"]
     assert "line 1 'ASAS ON;RESO MVP': the file's own conflict resolution is switched off under policy none" \
         in off["warnings"]
@@ -772,7 +779,7 @@ def test_unbounded_flags_are_one_line_and_write_nothing(tmp_path, capsys, flags)
     out = tmp_path / "out"
     code = E.main(["--policy", "none", "--cases", "a", "--out", str(out), *flags])
     err = capsys.readouterr().err
-    assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1 and flags[0] in err, err
+    assert code == USAGE.EXIT_USAGE and len(err.strip().splitlines()) == 1 and flags[0] in err, err
     assert not out.exists()
 
 
@@ -800,7 +807,7 @@ def test_kill_anywhere_then_resume_gives_every_row_once_and_no_orphans(tmp_path,
         orphans += [w for w in workers if _running(w)]
     final = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert final.returncode == E.EXIT_OK, final.stderr
-    rows = E.read_rows(tmp_path / "out" / "episodes.csv")
+    rows = RESULTS.read_rows(tmp_path / "out" / "episodes.csv")
     keys = [(r["policy"], r["scenario"]) for r in rows]
     n_files = len(list(scen.glob("*.scn")))
     assert len(keys) == len(set(keys)) == 2 * n_files and all(r["status"] == "ok" for r in rows)
@@ -816,7 +823,7 @@ def synthetic_rows(policies: dict[str, float], n: int = 200, seeds=("",), rng=No
     for policy, level in policies.items():
         for seed in seeds:
             for k in range(n):
-                r = {c: "" for c in E.COLUMNS}
+                r = {c: "" for c in RESULTS.COLUMNS}
                 r.update(policy=policy, weights_seed=seed, scenario=f"a_0_{k}", case="a", status="ok",
                          nominal_density=str(1 + k % 20), density=str(1 + (k * 7) % 20), nmacs="0",
                          los_time_s=f"{100 + 10 * k % 50}", speed_adherence=f"{level + noise[k]:.6f}")
@@ -827,19 +834,19 @@ def synthetic_rows(policies: dict[str, float], n: int = 200, seeds=("",), rng=No
 def test_bootstrap_interval_covers_the_mean_at_its_nominal_width():
     rng = np.random.default_rng(0)
     x = rng.normal(5.0, 2.0, 400)
-    lo, hi = E.bootstrap_ci([x.tolist()], np.random.default_rng(1))
+    lo, hi = TABLES.bootstrap_ci([x.tolist()], np.random.default_rng(1))
     half = 1.96 * x.std() / math.sqrt(x.size)
     assert lo < x.mean() < hi and (hi - lo) / 2 == pytest.approx(half, rel=0.15)
     # Seeds that disagree widen the interval beyond the episodes' own spread.
     seeds = [(x[:100] + shift).tolist() for shift in (-1.0, 0.0, 1.0)]
-    lo3, hi3 = E.bootstrap_ci(seeds, np.random.default_rng(1))
+    lo3, hi3 = TABLES.bootstrap_ci(seeds, np.random.default_rng(1))
     pooled = np.concatenate(seeds)
     assert hi3 - lo3 > 2 * 1.96 * pooled.std() / math.sqrt(pooled.size)
 
 
 def test_summary_bins_by_nominal_density_and_pools_weight_seeds(tmp_path):
     rows = synthetic_rows({"none": 0.5}) + synthetic_rows({"tf": 0.7}, seeds=("0", "1", "2"))
-    E.write_summary(tmp_path, rows)
+    TABLES.write_summary(tmp_path, rows)
     check_summary_csv(tmp_path, rows)
     table = list(csv.DictReader(open(tmp_path / "summary.csv", newline="")))
     avg = next(t for t in table if t["case"] == "a" and t["density"] == "Average")
@@ -853,7 +860,7 @@ def test_summary_bins_by_nominal_density_and_pools_weight_seeds(tmp_path):
 
 def test_compare_gives_the_paired_difference_with_its_interval(tmp_path, capsys):
     rows = synthetic_rows({"tf": 0.7, "none": 0.5}, seeds=("",))
-    E._write_rows(tmp_path / "episodes.csv", rows)
+    RESULTS.write_rows(tmp_path / "episodes.csv", rows)
     assert E.main(["compare", str(tmp_path), "tf", "none"]) == E.EXIT_OK
     out = capsys.readouterr().out
     diff = list(csv.DictReader(open(tmp_path / "compare-tf-vs-none.csv", newline="")))
@@ -862,7 +869,7 @@ def test_compare_gives_the_paired_difference_with_its_interval(tmp_path, capsys)
     assert overall["pairs"] == "200" and float(overall["speed_adherence_diff"]) == pytest.approx(0.2, abs=1e-6)
     assert float(overall["speed_adherence_ci_high"]) - float(overall["speed_adherence_ci_low"]) < 1e-5
     assert "+0.200 [+0.200, +0.200]*" in out
-    assert E.main(["compare", str(tmp_path), "tf", "mvp"]) == E.EXIT_USAGE
+    assert E.main(["compare", str(tmp_path), "tf", "mvp"]) == USAGE.EXIT_USAGE
     assert "has no policy 'mvp'; it has tf, none" in capsys.readouterr().err
 
 
@@ -873,11 +880,11 @@ def test_seeds_make_one_column_of_several_checkpoints(tmp_path):
     pols = E.resolve_policies(["none", str(tmp_path / "transformer-1-s{seed}")], ["0", "1"])
     assert [(p.tag, p.seed, p.label) for p in pols] == [
         ("none", "", "none"), ("transformer-1", "0", "transformer-1-s0"), ("transformer-1", "1", "transformer-1-s1")]
-    with pytest.raises(E.UsageError, match="needs --seeds"):
+    with pytest.raises(USAGE.UsageError, match="needs --seeds"):
         E.resolve_policies([str(tmp_path / "transformer-1-s{seed}")])
-    with pytest.raises(E.UsageError, match="no --policy path holds"):
+    with pytest.raises(USAGE.UsageError, match="no --policy path holds"):
         E.resolve_policies(["none"], ["0"])
-    with pytest.raises(E.UsageError, match="no checkpoint"):
+    with pytest.raises(USAGE.UsageError, match="no checkpoint"):
         E.resolve_policies([str(tmp_path / "transformer-1-s{seed}")], ["0", "2"])
 
 
@@ -888,7 +895,7 @@ def test_the_fast_backend_refuses_what_it_cannot_fly(tmp_path, capsys):
     for policy, where, says in refusals:
         code = E.main(["--policy", policy, *where, "--backend", "fast", "--out", str(tmp_path / f"out-{policy}")])
         err = capsys.readouterr().err
-        assert code == E.EXIT_USAGE and says in err and len(err.strip().splitlines()) == 1, err
+        assert code == USAGE.EXIT_USAGE and says in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_device_reaches_the_fast_backend_and_bluesky_refuses_cuda(tmp_path, monkeypatch, capsys):
@@ -912,7 +919,7 @@ def test_device_reaches_the_fast_backend_and_bluesky_refuses_cuda(tmp_path, monk
         out = tmp_path / "out"
         code = E.main(["--policy", "none", "--cases", "a", "--episodes", "1", "--out", str(out), *flags])
         err = capsys.readouterr().err
-        assert code == E.EXIT_USAGE and len(err.strip().splitlines()) == 1 and says in err, err
+        assert code == USAGE.EXIT_USAGE and len(err.strip().splitlines()) == 1 and says in err, err
         assert not out.exists()
 
 
@@ -921,7 +928,7 @@ def _fast_and_bluesky(tmp_path, bluesky_workdir, policies, cases, episodes, cros
     code = E.main(["--policy", *policies, "--cases", cases, "--episodes", str(episodes), "--backend", "fast",
                    "--crosscheck", str(crosscheck), "--out", str(out), "--workers", "2",
                    "--bluesky-dir", str(bluesky_workdir)])
-    return code, E.read_rows(out / "episodes.csv")
+    return code, RESULTS.read_rows(out / "episodes.csv")
 
 
 @pytest.mark.slow

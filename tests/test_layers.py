@@ -11,7 +11,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "marl_sa"
 SUBPACKAGES = ("core", "adapter", "envs", "rl", "deploy", "evaluation")
-BASE = ("procs", "resources")  # leaf helpers of the standard library only, for any layer
+BASE = ("procs", "resources", "usage")  # leaf helpers of the standard library only, for any layer
 ROOT = "root"  # marl_sa/__init__.py: the version, nothing else
 
 # Which layers each layer may import (its own included). "top": the command line, demo, benchmarks and the
@@ -23,8 +23,8 @@ ALLOWED = {
     "rl": {"rl", "core", "envs", "base", ROOT},
     "deploy": {"deploy", "core", "adapter", "rl", "base", ROOT},
     "evaluation": {"evaluation", "core", "adapter", "envs", "rl", "deploy", "scenarios", "base", ROOT},
-    "scenarios": {"core", ROOT},
-    "plots": {"core", ROOT},
+    "scenarios": {"core", "base", ROOT},
+    "plots": {"core", "base", ROOT},
     "base": set(),
 }
 # The arrows that go the other way, each inside the one function that needs it (docs/architecture.md).

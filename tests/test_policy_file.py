@@ -129,6 +129,6 @@ def test_the_layout_of_the_tensors_is_checked_as_safetensors_does(tmp_path):
 
 
 def test_the_module_needs_no_torch():
-    code = "import sys, marl_sa.rl.policy_file, marl_sa.evaluation.evaluate; print('torch' in sys.modules)"
+    code = "import sys, marl_sa.rl.policy_file, marl_sa.evaluation.cli; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.stdout.strip() == "False", out.stderr

@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 
 from marl_sa.envs.types import EnvConfig, WorkerError
-from marl_sa.evaluation import evaluate as E
+from marl_sa.evaluation import cli as E
+from marl_sa.evaluation import results as RESULTS
 
 from .conftest import REPO
 from .test_evaluate import SCENARIOS, cli_args, crash_and_hang_batch, flight
@@ -114,7 +115,7 @@ def assert_same_steps(a, b, steps: int) -> int:
 
 def rows_by_key(path: Path) -> dict[tuple, dict]:
     return {(r["policy"], r["weights_seed"], r["scenario"]): {k: v for k, v in r.items() if k not in NO_COMPARE}
-            for r in E.read_rows(path)}
+            for r in RESULTS.read_rows(path)}
 
 
 def quiet_evaluate(args) -> tuple[int, str]:
@@ -126,7 +127,7 @@ def quiet_evaluate(args) -> tuple[int, str]:
 
 def test_the_library_imports_no_ray():
     code = ("import sys\n"
-            "import marl_sa.evaluation.evaluate, marl_sa.rl.train, marl_sa.evaluation.ray, marl_sa.envs.ray\n"
+            "import marl_sa.evaluation.cli, marl_sa.rl.train, marl_sa.evaluation.ray, marl_sa.envs.ray\n"
             "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -152,7 +153,7 @@ def test_bluesky_rows_on_ray_equal_the_pools_and_resume_the_same_way(local_ray, 
     # An interrupted run to resume: its episodes.csv holds bad_command's row (as the pool wrote it) only.
     on_ray = tmp_path / "ray"
     on_ray.mkdir()
-    E._write_rows(on_ray / "episodes.csv", [r for r in E.read_rows(pool / "episodes.csv")
+    RESULTS.write_rows(on_ray / "episodes.csv", [r for r in RESULTS.read_rows(pool / "episodes.csv")
                                             if r["scenario"] == "bad_command"])
     monkeypatch.setattr(E, "run_batch", R.run_batch)
     code_ray, said = quiet_evaluate(cli_args(policy=["none"], scenarios=files, out=on_ray,
@@ -194,7 +195,7 @@ def test_a_fast_task_past_its_time_is_failed_rows_not_a_hang(local_ray, tmp_path
                                       crosscheck=0, out=tmp_path / "out"))
     assert time.monotonic() - t0 < 120.0
     assert code == E.EXIT_FAILED
-    assert [r["status"] for r in E.read_rows(tmp_path / "out" / "episodes.csv")] == [
+    assert [r["status"] for r in RESULTS.read_rows(tmp_path / "out" / "episodes.csv")] == [
         "failed: its task ran past 0.01 s of wall time"] * 2
 
 
@@ -204,7 +205,7 @@ def test_a_crashing_or_hanging_episode_is_a_failed_row_and_the_rest_go_on(local_
     monkeypatch.setattr(E, "run_batch", R.run_batch)
     code, _ = quiet_evaluate(args)
     assert code == E.EXIT_FAILED
-    rows = {r["scenario"]: r for r in E.read_rows(tmp_path / "out" / "episodes.csv")}
+    rows = {r["scenario"]: r for r in RESULTS.read_rows(tmp_path / "out" / "episodes.csv")}
     assert rows["a_crash"]["status"].startswith("failed: the worker process died (actor 0 (pid ")
     # Progress goes to the driver without waiting for it: the reports of the last seconds may die with the actor.
     reached = re.search(r"\(simulated (\d+) of 60 s when last heard of\)$|\(before its first progress report\)$",
@@ -237,7 +238,7 @@ def test_train_with_the_ray_flag_gives_the_metrics_and_weights_of_a_run_without(
         out = tmp_path / name
         assert train.main(["--backend", "fast", "--envs", "3", "--horizon", "24", "--updates", "2", "--threads", "1",
                            "--seed", "3", "--out", str(out), *extra]) == 0
-        rows = E.read_rows(out / "metrics.csv")
+        rows = RESULTS.read_rows(out / "metrics.csv")
         runs[name] = ([{k: v for k, v in r.items() if k not in timing} for r in rows],
                       (out / "policy.safetensors").read_bytes())
     assert len(runs["here"][0]) == 2 and runs["ray"] == runs["here"]

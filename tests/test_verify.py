@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marl_sa.evaluation import evaluate as ev
+from marl_sa.evaluation import cli as E
+from marl_sa.evaluation import results as RESULTS
 from marl_sa.evaluation import verify
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,9 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results") / "eval"
-    code = ev.main(["--policy", "tf=checkpoints/transformer-1", "none", "--cases", "a", "--episodes", "2",
+    code = E.main(["--policy", "tf=checkpoints/transformer-1", "none", "--cases", "a", "--episodes", "2",
                     "--backend", "fast", "--crosscheck", "0", "--no-tracks", "--time-limit", "300", "--out", str(out)])
-    assert code == ev.EXIT_OK
+    assert code == E.EXIT_OK
     return out
 
 
@@ -32,10 +33,10 @@ def _copy(results, tmp_path):
 
 
 def _rewrite(folder, change):
-    rows = ev.read_rows(folder / "episodes.csv")
+    rows = RESULTS.read_rows(folder / "episodes.csv")
     change(rows)
     with open(folder / "episodes.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(ev.COLUMNS))
+        w = csv.DictWriter(f, fieldnames=list(RESULTS.COLUMNS))
         w.writeheader()
         w.writerows(rows)
 
@@ -94,12 +95,12 @@ def test_usage_errors_are_one_line(tmp_path, capsys):
 
 
 def test_rows_name_the_files_relative_to_the_working_directory(results):
-    rows = ev.read_rows(results / "episodes.csv")
+    rows = RESULTS.read_rows(results / "episodes.csv")
     tf = next(r for r in rows if r["policy"] == "tf")
     assert tf["policy_spec"] == "checkpoints/transformer-1/policy.safetensors"
     none = next(r for r in rows if r["policy"] == "none")
     assert none["policy_spec"] == "none"
-    assert ev.recorded_path("/") == "/"
+    assert RESULTS.recorded_path("/") == "/"
 
 
 @pytest.mark.slow

@@ -2,7 +2,7 @@
 cluster, and Ray itself (`connect`, `connected`, `cluster_cpus`), which the evaluation's Ray tasks
 (:mod:`marl_sa.evaluation.ray`) use too.
 
-Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluation.evaluate`` and ``marl_sa.rl.train``
+Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluation.cli`` and ``marl_sa.rl.train``
 stay free of it. Every entry point takes ``address``: None starts a local Ray with this machine's cores (and
 shuts it down after); an address (``ray start --head`` printed it, or ``auto``) joins that cluster. Where Ray
 is already running in this process (a caller's ``ray.init``), it is used as it is and left running.

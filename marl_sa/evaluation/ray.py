@@ -1,17 +1,17 @@
 """Ray for the evaluation (``pip install marl-sa[ray]``): its episodes as Ray tasks, on one machine or across
 a cluster. Ray itself and the trainer's Ray actors are :mod:`marl_sa.envs.ray`'s.
 
-Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluation.evaluate`` and ``marl_sa.rl.train``
+Nothing here imports ``ray`` until a function is called: ``import marl_sa.evaluation.cli`` and ``marl_sa.rl.train``
 stay free of it. Every entry point takes ``address``: None starts a local Ray with this machine's cores (and
 shuts it down after); an address (``ray start --head`` printed it, or ``auto``) joins that cluster. Where Ray
 is already running in this process (a caller's ``ray.init``), it is used as it is and left running.
 
-Evaluation (`run_batch`, `run_fast`): the drop-ins for ``evaluate.run_batch`` and ``evaluate._run_fast``,
-same arguments, same rows, written to episodes.csv as each episode ends; resuming is evaluate()'s, which skips
+Evaluation (`run_batch`, `run_fast`): the drop-ins for ``pool.run_batch`` and ``cli._run_fast``,
+same arguments, same rows, written to episodes.csv as each episode ends; resuming is ``cli.evaluate``'s, which skips
 the rows already there. On BlueSky each episode is one Ray task, a call of `EpisodeActor.run`: the actor is
 the pool's worker, one BlueSky kept across episodes as the pool keeps it (a plain task would start a BlueSky
 per episode, or depend on Ray reusing its worker processes), a file that sets up BlueSky's own resolution
-given a fresh one, its episode replayed by ``evaluate.run_episode``. A task whose actor dies, or whose
+given a fresh one, its episode replayed by ``runner.run_episode``. A task whose actor dies, or whose
 simulated time stands still for evaluate's wall guard, becomes a failed row saying so, and a new actor takes
 the next episode. On the fast backend a task flies a chunk of episodes (``evaluation.fast.fly``); one that dies
 or overruns ``task_timeout_s`` makes failed rows of its chunk. The BlueSky cross-check of a sample runs on
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from marl_sa.envs.ray import as_actor, cluster_cpus, connected, death, import_ray, kill
-from marl_sa.evaluation import evaluate as E
+from marl_sa.evaluation import cli, pool, results, runner
 from marl_sa.procs import clip
 
 FAST_TASK_TIMEOUT_S = 3600.0  # wall time for one chunk of fast-backend episodes before its rows fail
@@ -64,7 +64,7 @@ class EpisodeActor:
     Its output goes to ``log_path`` where that folder can be written on its node, else to Ray's log."""
 
     def __init__(self, workdir: str, plugins: tuple[str, ...], log_path: str):
-        # A policy's torch threads beyond one only fight BlueSky for the cores (evaluate._worker_main):
+        # A policy's torch threads beyond one only fight BlueSky for the cores (runner.worker_main):
         # set before anything imports torch.
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ[var] = "1"
@@ -90,10 +90,10 @@ class EpisodeActor:
         return os.getpid(), import_ray().util.get_node_ip_address(), self.init_error
 
     def run(self, job: dict, progress, key: int) -> dict:
-        """One episode (``evaluate.run_episode``); its simulated time goes to ``progress`` as it advances."""
+        """One episode (``runner.run_episode``); its simulated time goes to ``progress`` as it advances."""
         job = dict(job, metrics_path=str(Path(self.tmp) / "metrics.csv"))
         try:
-            return E.run_episode(self.simulation, job, progress=lambda t: progress.report.remote(key, t))
+            return runner.run_episode(self.simulation, job, progress=lambda t: progress.report.remote(key, t))
         except Exception as exc:
             traceback.print_exc()
             why = f"{type(exc).__name__}: {clip(exc, 200)}"
@@ -119,7 +119,7 @@ class _Runner:
     episodes: int = 0
     ran_alone: bool = False
 
-    fits = E._Worker.fits  # the pool's rule: a file that needs a fresh BlueSky gets one
+    fits = pool.Worker.fits  # the pool's rule: a file that needs a fresh BlueSky gets one
 
     def name(self) -> str:
         return f"actor {self.k}" + (f" (pid {self.pid} on {self.node})" if self.pid else "")
@@ -127,13 +127,13 @@ class _Runner:
 
 def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir: Path,
               plugins: tuple[str, ...] = (), echo=print, *, address: str | None = None) -> None:
-    """``evaluate.run_batch`` on Ray: ``jobs`` on up to ``n_workers`` EpisodeActors (None: one per CPU of the
+    """``pool.run_batch`` on Ray: ``jobs`` on up to ``n_workers`` EpisodeActors (None: one per CPU of the
     cluster), one row appended to ``rows_file`` per finished episode."""
     ray = import_ray()
     with connected(address):
         logs = run.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        writer = csv.DictWriter(rows_file, fieldnames=list(E.COLUMNS))
+        writer = csv.DictWriter(rows_file, fieldnames=list(results.COLUMNS))
         pending = list(jobs)
         n = min(n_workers or cluster_cpus(), cluster_cpus(), len(pending))
         actor_cls = as_actor(EpisodeActor, num_cpus=1, max_restarts=0, max_task_retries=0)
@@ -148,7 +148,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
         next_k = n
         init_failures = 0
 
-        record = E.recorder(writer, rows_file, run, echo)
+        record = results.recorder(writer, rows_file, run, echo)
 
         def retire(r: _Runner) -> None:
             nonlocal next_k
@@ -180,7 +180,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                         if r.ready_ref is not None or r.ref is not None}
                 if not refs:
                     break
-                timeout = min([E.PROGRESS_S] + [r.advanced_s + E._wall_guard_s(r.job[2]) - time.monotonic()
+                timeout = min([runner.PROGRESS_S] + [r.advanced_s + pool.wall_guard_s(r.job[2]) - time.monotonic()
                                                 for r in busy])
                 done, _ = ray.wait(list(refs), num_returns=1, timeout=max(0.1, timeout))
                 if busy:
@@ -206,7 +206,7 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                             raise RuntimeError(f"BlueSky did not start: {why}; see {logs}")
                         continue
                     policy, scenario, job = r.job
-                    reached = E._reached(r)
+                    reached = pool.reached(r)
                     r.job, r.ref = None, None
                     try:
                         result = ray.get(ref)
@@ -224,9 +224,9 @@ def run_batch(jobs: list[tuple], run, rows_file, n_workers: int | None, workdir:
                         retire(r)
                 for r in [r for r in runners.values() if r.job is not None]:
                     stalled_s = time.monotonic() - r.advanced_s
-                    if stalled_s > E._wall_guard_s(r.job[2]):
+                    if stalled_s > pool.wall_guard_s(r.job[2]):
                         record(*r.job, None, f"failed: hung: its simulated time did not advance for "
-                                             f"{stalled_s:.0f} s of wall time{E._reached(r)}")
+                                             f"{stalled_s:.0f} s of wall time{pool.reached(r)}")
                         r.job, r.ref = None, None
                         retire(r)
         finally:
@@ -250,7 +250,7 @@ def fly_chunk(model, plans: list, case: str, stop_in_los: bool, sample_seeds: tu
 def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: int | None, workdir: Path,
              out: Path, *, address: str | None = None, episodes_per_task: int | None = None,
              task_timeout_s: float = FAST_TASK_TIMEOUT_S) -> bool:
-    """``evaluate._run_fast`` on Ray: the fast-backend episodes in tasks of ``episodes_per_task`` (default: an
+    """``cli._run_fast`` on Ray: the fast-backend episodes in tasks of ``episodes_per_task`` (default: an
     even share of the cluster's CPUs, at most evaluation.fast.ENVS_AT_ONCE), as many at once as the cluster has
     CPUs, one row each as its task ends; then the BlueSky cross-check of a sample (`run_batch`). A task that dies
     or runs past ``task_timeout_s`` makes a failed row of each of its episodes. True: the cross-check failed.
@@ -264,16 +264,16 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
         cpus = cluster_cpus()
         per_task = episodes_per_task or max(1, min(ENVS_AT_ONCE, math.ceil(len(jobs) / cpus)))
         queue = []  # (its episodes, the arguments of its task)
-        for case, stop, group, model in E.fast_groups(jobs, run):
+        for case, stop, group, model in cli.fast_groups(jobs, run):
             model_ref = ray.put(model)
             for i in range(0, len(group), per_task):
                 chunk = group[i:i + per_task]
                 queue.append((chunk, (model_ref, [plan_of(s) for _, s, _ in chunk], case, stop,
-                                      E.sample_seeds_of(chunk), [job["time_limit_s"] for _, _, job in chunk])))
+                                      cli.sample_seeds_of(chunk), [job["time_limit_s"] for _, _, job in chunk])))
         # No more tasks than CPUs in flight, so that a task's wall time is its own, not its wait in Ray's queue.
         in_flight: dict = {}  # ref -> (its episodes, when it was submitted)
         fast_rows: list[tuple[dict, tuple]] = []
-        record = E.recorder(writer, rows_file, run, echo)
+        record = results.recorder(writer, rows_file, run, echo)
         try:
             while queue or in_flight:
                 while queue and len(in_flight) < cpus:
@@ -297,10 +297,10 @@ def run_fast(jobs: list[tuple], run, writer, rows_file, echo, args, n_workers: i
                         if rows is None:
                             record(p, s, job, None, f"failed: {why}", note="fast")
                         else:
-                            fast_rows.append((record(p, s, job, E.fast_result(job, rows[k]), "ok", note="fast"),
+                            fast_rows.append((record(p, s, job, cli.fast_result(job, rows[k]), "ok", note="fast"),
                                               (p, s, job)))
         finally:
             for ref in in_flight:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
-        return E.crosscheck(fast_rows, args, n_workers, workdir, out, replay=run_batch)
+        return cli.crosscheck(fast_rows, args, n_workers, workdir, out, replay=run_batch)

@@ -23,16 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from marl_sa.core import airspace
-from marl_sa.evaluation import evaluate as ev
+from marl_sa.evaluation import cli, results
+from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError
 
-EXIT_OK, EXIT_DIFFERED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_DIFFERED = 0, 1  # and EXIT_USAGE (2), marl_sa.usage's
 # What a row's episode produced; identity and bookkeeping columns (wall time, paths, warnings) are not compared.
-COMPARED = (*ev.METRIC_COLUMNS, "status", "ended", "stop_in_los", "actions", "backend", "time_limit_s")
+COMPARED = (*results.METRIC_COLUMNS, "status", "ended", "stop_in_los", "actions", "backend", "time_limit_s")
 MAX_ROWS = 1000
-
-
-class UsageError(Exception):
-    """A bad argument: one line on stderr, exit code 2."""
 
 
 def pick_rows(rows: Sequence[dict], per_column: int, rng: np.random.Generator,
@@ -68,7 +65,7 @@ def scenario_file(row: dict, folder: Path, spare: Path) -> Path:
 
 def _policy_spec(row: dict, folder: Path) -> str:
     spec = row["policy_spec"]
-    if spec.lower() in ev.BASELINES:
+    if spec.lower() in results.BASELINES:
         return spec.lower()
     for candidate in (Path(spec), folder / spec):
         if candidate.exists():
@@ -78,7 +75,7 @@ def _policy_spec(row: dict, folder: Path) -> str:
 
 def rerun_argv(row: dict, scenario: Path, spec: str, out: Path, bluesky_dir: str | None) -> list[str]:
     """The evaluate command line that flies ``row`` again into ``out``."""
-    tag = "policy" if spec in ev.BASELINES else "rerun"
+    tag = "policy" if spec in results.BASELINES else "rerun"
     argv = ["--policy", f"{tag}={spec}", "--scenarios", str(scenario), "--out", str(out), "--workers", "1",
             "--backend", row.get("backend") or "bluesky", "--time-limit", row["time_limit_s"],
             "--early-termination", row.get("stop_in_los") or "off", "--no-tracks"]
@@ -98,7 +95,7 @@ def differences(committed: dict, now: dict) -> list[str]:
 
 def verify(folder: Path, per_column: int, seed: int, policies: Sequence[str] = (),
            bluesky_dir: str | None = None) -> int:
-    rows = ev.read_rows(folder / "episodes.csv")
+    rows = results.read_rows(folder / "episodes.csv")
     if not rows:
         raise UsageError(f"{folder / 'episodes.csv'} holds no rows: give an evaluation folder")
     unknown = sorted(set(policies) - {r["policy"] for r in rows})
@@ -120,8 +117,8 @@ def verify(folder: Path, per_column: int, seed: int, policies: Sequence[str] = (
                 continue
             log = where / "evaluate.log"
             with open(log, "w") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
-                code = ev.main(argv)
-            again = ev.read_rows(where / "out" / "episodes.csv")
+                code = cli.main(argv)
+            again = results.read_rows(where / "out" / "episodes.csv")
             if len(again) != 1:
                 tail = " | ".join(log.read_text().strip().splitlines()[-3:])
                 print(f"[{k + 1}/{len(chosen)}] {name}: evaluate gave {len(again)} rows (exit {code}): {tail}",
@@ -137,7 +134,7 @@ def verify(folder: Path, per_column: int, seed: int, policies: Sequence[str] = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = ev._OneLineParser(prog="python -m marl_sa.verify", description=__doc__,
+    p = OneLineParser(prog="python -m marl_sa.verify", description=__doc__,
                           formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dir", metavar="DIR", help="an evaluation folder (its episodes.csv)")
     p.add_argument("--rows", type=int, default=2, metavar="K",
@@ -154,7 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.rows <= MAX_ROWS or args.seed < 0:
             raise UsageError(f"--rows must be 1 to {MAX_ROWS} and --seed non-negative, got {args.rows}, {args.seed}")
         return verify(Path(args.dir), args.rows, args.seed, args.policy, args.bluesky_dir)
-    except (UsageError, ev.UsageError) as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
 
