@@ -409,7 +409,7 @@ def test_config_values_lie_under_flags_and_network_widths_are_settable(tmp_path)
     ({"policy_config": {"kind": "attention"}}, "policy_config.kind is 'attention' but policy is 'transformer'"),
     ({"policy_config": {"heads": 7}}, "divisible by heads"),
     ({"backend": "gpu"}, "backend must be one of"),
-    ({"resume": True}, "command-line choice"),
+    ({"resume": "yes"}, "resume must be true or false"),
     ({"ppo": {"critic_grad": "both"}}, "critic_grad must be one of"),
     ([1, 2], "a config is an object"),
 ])
@@ -421,6 +421,22 @@ def test_a_bad_config_is_refused_with_what_is_wrong(tmp_path, content, said, cap
     with pytest.raises(SystemExit) as exc:
         parse_args(["--config", str(cfg)])
     assert exc.value.code == 2 and said in capsys.readouterr().err
+
+
+def test_a_resumed_runs_config_json_starts_a_fresh_run_with_its_settings(tmp_path):
+    """A resumed run's config.json says resume: true; given as --config it starts a new run, as the
+    shipped checkpoints' READMEs tell users to."""
+    first = tmp_path / "first"
+    assert _train(first, "--backend", "fast", "--updates", "1", "--alpha-los", "2").returncode == 0
+    res = _train(first, "--backend", "fast", "--updates", "2", "--resume", "--alpha-los", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    cfg = json.loads((first / "config.json").read_text())
+    assert cfg["resume"] is True and cfg["updates"] == 2
+    second = tmp_path / "second"
+    res = _train(second, "--config", str(first / "config.json"), "--updates", "1")
+    assert res.returncode == 0 and "resuming" not in res.stderr, res.stderr[-3000:]
+    again = json.loads((second / "config.json").read_text())
+    assert again["resume"] is False and again["alpha_los"] == 2.0 and again["backend"] == "fast"
 
 
 def test_resume_refuses_a_config_that_differs_from_the_run(tmp_path):

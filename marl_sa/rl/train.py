@@ -142,7 +142,9 @@ _POLICY_FIELDS_IN_ARGS = {"kind": "policy", "layers": "layers", "signed_speed_de
 def load_config(path: str) -> dict:
     """The settings of a JSON config file (``--config``), checked key by key: a dict of Args field names to
     values, "ppo" a dict of PPOConfig fields, "policy_config" a dict of PolicyConfig fields. Any subset may
-    be given; a run's own config.json is such a file. Raises ValueError saying what is wrong."""
+    be given; a run's own config.json is such a file. Its "resume" records how that run was last started and
+    is not applied: whether this call resumes is the command line's --resume. Raises ValueError saying what
+    is wrong."""
     try:
         data = json.loads(Path(path).read_text())
     except OSError as err:
@@ -156,8 +158,8 @@ def load_config(path: str) -> dict:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)}; a config's keys are {', '.join(sorted(known))}")
-    if data.get("resume", False) is not False:
-        raise ValueError(f"{path}: resume is a command-line choice (--resume), not a setting of a run")
+    if not isinstance(data.get("resume", False), bool):
+        raise ValueError(f"{path}: resume must be true or false, got {data['resume']!r}")
     settings: dict = {}
     for name, value in data.items():
         if name == "ppo":
