@@ -478,3 +478,11 @@ def test_every_shipped_config_is_a_valid_config_file():
     recipe = parse_args(["--config", str(REPO / "experiments" / "configs" / "recipe.json"), "--seed", "2"])
     assert recipe.ppo.value_norm and recipe.ppo.clip_vloss and recipe.seed == 2 and recipe.horizon == 4096
     assert recipe.ppo.num_minibatches == 128
+
+
+@pytest.mark.parametrize("config", sorted((REPO / "checkpoints").glob("*/config.json")), ids=lambda p: p.parent.name)
+def test_every_shipped_checkpoints_config_json_is_a_config(config, tmp_path):
+    from marl_sa.rl.train import parse_args
+
+    args = parse_args(["--config", str(config), "--out", str(tmp_path / "run")])
+    assert not args.resume and args.policy == json.loads(config.read_text())["policy"]
