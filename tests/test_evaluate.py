@@ -858,6 +858,28 @@ def test_summary_bins_by_nominal_density_and_pools_weight_seeds(tmp_path):
     assert "Weight seeds: none 1, tf 3." in text and "nominal density" in text
 
 
+def test_summary_intervals_do_not_depend_on_the_order_of_the_rows(tmp_path):
+    """episodes.csv is in the order the workers finished: the same rows in another order (another policy first
+    among them) give the same intervals, to the byte."""
+    rng = np.random.default_rng(11)
+    rows = synthetic_rows({"none": 0.5}, n=60) + synthetic_rows({"tf": 0.7}, n=60, seeds=("0", "1", "2"))
+    for r in rows:
+        r.update(nmacs=str(int(rng.integers(0, 3))), los_time_s=f"{rng.uniform(0, 3000):.1f}")
+    shuffled = [rows[i] for i in rng.permutation(len(rows))]
+    first = next(i for i, r in enumerate(shuffled) if r["policy"] != rows[0]["policy"])
+    shuffled.insert(0, shuffled.pop(first))  # the columns come in another order too
+    tables = []
+    for name, these in (("file", rows), ("shuffled", shuffled)):
+        (tmp_path / name).mkdir()
+        TABLES.write_summary(tmp_path / name, these)
+        with open(tmp_path / name / "summary.csv", newline="") as f:
+            tables.append(list(csv.DictReader(f)))
+    intervals = [c for c in tables[0][0] if c.endswith(("_ci_low", "_ci_high"))]
+    assert len(intervals) == 2 * 2 * len(TABLES.METRICS)
+    assert [[t[c] for c in intervals] for t in tables[1]] == [[t[c] for c in intervals] for t in tables[0]]
+    assert len({t["tf/speed_adherence_ci_low"] for t in tables[0]} - {""}) > 1  # intervals there to differ
+
+
 def test_compare_gives_the_paired_difference_with_its_interval(tmp_path, capsys):
     rows = synthetic_rows({"tf": 0.7, "none": 0.5}, seeds=("",))
     RESULTS.write_rows(tmp_path / "episodes.csv", rows)

@@ -4,6 +4,7 @@ intervals, ``summary.csv`` and ``summary.md``, and paired differences between tw
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -95,11 +96,25 @@ def _numbers(frame: pd.DataFrame, columns: Iterable[str]) -> pd.DataFrame:
     return frame.assign(**{c: pd.to_numeric(frame[c], errors="coerce").astype(float) for c in columns})
 
 
+def _row_order(frame: pd.DataFrame) -> list[int]:
+    """Positions of the rows of an `episodes_frame` sorted by what they hold: policy, weight seed, case, scenario,
+    generator seed and index (numbers in them by value), then every column's text. The order of episodes.csv is
+    the order in which the workers finished; this one is the same for the same rows in any order."""
+    def natural(text: str) -> list:
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
+
+    key = [(r[0], natural(r[1]), _case_order(r[3]), natural(r[2]), natural(r[4]), natural(r[5]), r)
+           for r in frame[list(COLUMNS)].astype(str).itertuples(index=False, name=None)]
+    return sorted(range(len(key)), key=key.__getitem__)
+
+
 def ok_episodes(frame: pd.DataFrame) -> pd.DataFrame:
-    """The ok episodes of an `episodes_frame`, their metrics as numbers (NaN where empty), each in its density bin.
+    """The ok episodes of an `episodes_frame`, their metrics as numbers (NaN where empty), each in its density bin,
+    in `_row_order` (so that nothing drawn from them depends on the order of the file's rows).
 
     ``bin_density`` is the scenario's: its plan's nominal density where a row of it has one, else the density
     policy none reached on it, else the episode's own; ``basis`` says which (a key of BIN_BASES)."""
+    frame = frame.iloc[_row_order(frame)].reset_index(drop=True)
     frame = _numbers(frame, ("density", "nominal_density", *METRICS))
     ok = frame[frame.status == "ok"]
     scenario = ["case", "scenario"]
@@ -138,10 +153,12 @@ def summary_table(ok: pd.DataFrame, policies: Sequence[str]) -> pd.DataFrame:
         slots.append((env, case, "Average", of_case))
     slots.append(("Overall", "", "Average", ok))
     counted = pd.concat([episodes.assign(slot=k) for k, (*_, episodes) in enumerate(slots)])
-    counted["policy"] = pd.Categorical(counted.policy, categories=policies)
-    # One generator for the table, drawn from in its order (slot, then policy): the same rows, the same intervals.
+    counted = counted[counted.policy.isin(policies)]
+    # One generator for the table, drawn from by slot, then policy by name (not the columns' order, which is the
+    # order the policies first appear in), each cell's episodes in `_row_order`: the same rows, in any order, give
+    # the same intervals.
     rng = np.random.default_rng(0)
-    cells = {key: _cell(episodes, rng) for key, episodes in counted.groupby(["slot", "policy"], observed=True)}
+    cells = {key: _cell(episodes, rng) for key, episodes in counted.groupby(["slot", "policy"], sort=True)}
     every = pd.MultiIndex.from_product([range(len(slots)), policies], names=["slot", "policy"])
     wide = pd.DataFrame.from_dict(cells, orient="index", columns=list(CELL_COLUMNS), dtype=float)
     wide = wide.reindex(every).unstack("policy")
