@@ -9,7 +9,8 @@ scenario must reach 600 s with no failed advisory cycle; what the plugin said is
 The fast test runs them at DT 1 (the step the paper's agents act at); the slow ones at each file's own DT
 (BlueSky's default 0.05 s: twenty steps a second), and ``0-demo-scenario.scn`` (875 airliners created over
 its timeline, about 405 at once in its first seconds; it calls a sector file that is not there).
-BlueSky's ``IC`` forces a ``.scn`` suffix, so ``CIRCLE12.SCN`` is copied as ``CIRCLE12.scn`` first.
+BlueSky's ``IC`` forces a ``.scn`` suffix, so ``CIRCLE12.SCN`` is copied as ``CIRCLE12.scn`` first. The BlueSky
+side is tests/bluesky_scripts/external_scenarios.py.
 """
 
 from __future__ import annotations
@@ -21,36 +22,6 @@ import pytest
 from .conftest import EXTERNAL_SCENARIOS
 
 SIM_S = 600.0
-
-REPLAY = r'''
-import torch
-from marl_sa.rl.policy import PolicyConfig, make_policy
-torch.manual_seed(0)
-net = advisor.NetworkAdvisor(make_policy(PolicyConfig()), "random-transformer", deterministic=False)
-results = {}
-for job in ARGS["jobs"]:
-    if job["load"]:
-        command("PLUGINS LOAD " + job["load"])
-    t0 = time.perf_counter()
-    ic = command("IC " + job["path"])
-    step()  # IC resets BlueSky (and MARLSA's metrics); the file's first commands run in this step
-    if ARGS["dt_s"]:
-        sim.stack(f"DT {ARGS['dt_s']}")
-    HOST.advisor = net
-    command("MARLSA ON")
-    seen, most, advised = set(), 0, 0
-    while BS.sim.simt < ARGS["sim_s"] - 1e-9:
-        step()
-        seen |= set(BS.traf.id)
-        most = max(most, BS.traf.ntraf)
-    messages = sim.take_messages()
-    results[job["name"]] = dict(
-        ic=ic, simt=BS.sim.simt, dt=BS.sim.simdt, ticks=HOST.ticks, seen=len(seen), most=most,
-        warnings=sorted(HOST.warnings), row=HOST.metrics_row(), wall_s=time.perf_counter() - t0,
-        marlsa=[m for m in messages if "MARLSA" in m], failed=[m for m in messages if "cycle failed" in m])
-emit(results=results)
-'''
-
 
 def scenario_jobs(tmp_path, names):
     jobs = []
@@ -91,7 +62,7 @@ def test_external_scenarios_run_600_s_with_advisories(run_bluesky, tmp_path):
     # SYNTHETIC makes ASAS-SUPER8's traffic (SYN SUPER 8); loaded last, as ASAS-WALL's SYN WALL then
     # crashes stock BlueSky 1.1.1 itself (an IndexError in its OpenAP model, with or without MARLSA).
     jobs.append(dict(jobs[names.index("ASAS-SUPER8.scn")], name="ASAS-SUPER8.scn+SYNTHETIC", load="SYNTHETIC"))
-    out = run_bluesky(REPLAY, jobs=jobs, dt_s=1, sim_s=SIM_S, timeout_s=300)
+    out = run_bluesky("external_scenarios", jobs=jobs, dt_s=1, sim_s=SIM_S, timeout_s=300)
     results = out["results"]
     check(results, [j["name"] for j in jobs])
     assert results["ASAS-SUPER8.scn+SYNTHETIC"]["seen"] == 8
@@ -109,14 +80,14 @@ def test_external_scenarios_run_600_s_with_advisories(run_bluesky, tmp_path):
 def test_external_scenarios_at_their_own_dt(run_bluesky, tmp_path):
     names = small_scenarios()
     jobs = scenario_jobs(tmp_path, names)
-    out = run_bluesky(REPLAY, jobs=jobs, dt_s=0, sim_s=SIM_S, timeout_s=1800)
+    out = run_bluesky("external_scenarios", jobs=jobs, dt_s=0, sim_s=SIM_S, timeout_s=1800)
     check(out["results"], names)
 
 
 @pytest.mark.slow
 def test_demo_scenario_875_aircraft(run_bluesky, tmp_path):
     jobs = scenario_jobs(tmp_path, ["0-demo-scenario.scn"])
-    out = run_bluesky(REPLAY, jobs=jobs, dt_s=0, sim_s=SIM_S, timeout_s=1800)  # its own DT, 0.05 s
+    out = run_bluesky("external_scenarios", jobs=jobs, dt_s=0, sim_s=SIM_S, timeout_s=1800)  # its own DT, 0.05 s
     check(out["results"], ["0-demo-scenario.scn"])
     r = out["results"]["0-demo-scenario.scn"]
     assert r["seen"] >= 500 and r["most"] >= 400  # its 875 CREs are spread over hours: 563 in 600 s

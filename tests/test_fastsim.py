@@ -1,8 +1,8 @@
 """The batched backend, marl_sa.envs.fastsim: against BlueSky, against the shared controller, and alone.
 
 Against BlueSky (slow): the same plan and the same advisories fly in `SeparationEnv` on BlueSky (in a
-subprocess of its own, conftest's ``run_python``) and in `FastVectorEnv`; every step's positions, CAS, headings,
-rewards, flags, active waypoints, features, removals (cause and second), LoS events and the episode's
+subprocess of its own: tests/bluesky_scripts/fastsim_env.py) and in `FastVectorEnv`; every step's positions, CAS,
+headings, rewards, flags, active waypoints, features, removals (cause and second), LoS events and the episode's
 metrics are compared: random traffic of the training sector and of cases a, b and c (their routes through a
 merge point, a crossing or an interior waypoint, fly-by turns and all), constructed training-sector events,
 constructed case (c) turns (a 175 deg reversal, a waypoint passed in the first step, a hover mid-turn), and one
@@ -20,10 +20,8 @@ measured in BlueSky 1.1.1.
 
 from __future__ import annotations
 
-import inspect
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +33,8 @@ from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 from marl_sa.envs import fastsim
 from marl_sa.envs.fastsim import FastVectorEnv
 from marl_sa.envs.types import Batch, EnvConfig, WorkerError
-from tests.conftest import run_python
-
-CAUSES = ("nmac", "destination", "eta", "stopped_in_los")
+from tests.bluesky_scripts.recorder import CAUSES, Recorder, plan_to_json
+from tests.conftest import run_script
 
 # --- bounds against BlueSky and why they suffice --------------------------------------------------------
 # The fast backend replays BlueSky's own arithmetic (its bearing, ISA conversions, acceleration and sphere
@@ -67,105 +64,9 @@ def action_table(seed: int, horizon_s: int, n: int = 20) -> np.ndarray:
     return table
 
 
-class Recorder:
-    """Each step's outcome in flat arrays, the same on both sides (its source runs in the BlueSky snippet)."""
-
-    def __init__(self):
-        self.steps, self.rows, self.states, self.feats, self.removals = [], [], [], [], []
-
-    def step(self, t, callsigns, rewards, terminated, truncated):
-        for cs, r, te, tr in zip(callsigns, rewards, terminated, truncated, strict=True):
-            self.rows.append((len(self.steps), int(cs[2:]), float(r), bool(te), bool(tr)))
-        self.steps.append(float(t))
-
-    def state(self, snap):
-        for i, cs in enumerate(snap.callsigns):
-            self.states.append((len(self.steps), snap.time_s, int(cs[2:]), *snap.pos_m[i], *snap.vel_mps[i],
-                                snap.heading_deg[i], snap.cas_mps[i], bool(snap.lnav[i]), int(snap.active_wp[i])))
-
-    def features(self, callsigns, ownship, intruders, mask):
-        width = 19
-        for i, cs in enumerate(callsigns):
-            row = np.zeros(2 + width * 8)
-            row[:2] = ownship[i]
-            k = intruders.shape[1]
-            row[2:2 + 7 * k] = np.asarray(intruders[i], np.float64).ravel()
-            row[2 + 7 * width:2 + 7 * width + k] = mask[i]
-            self.feats.append((len(self.steps), int(cs[2:]), *row))
-
-    def removal(self, t, callsign, cause):
-        causes = ["nmac", "destination", "eta", "stopped_in_los"]
-        self.removals.append((float(t), int(callsign[2:]), causes.index(cause)))
-
-    def arrays(self):
-        def arr(rows, width):
-            return np.array(rows, dtype=np.float64).reshape(-1, width)
-        return dict(steps=np.array(self.steps), rows=arr(self.rows, 5), states=arr(self.states, 11),
-                    feats=arr(self.feats, 2 + 2 + 19 * 8), removals=arr(self.removals, 3))
-
-
-def plan_to_json(plan) -> dict:
-    return dict(flights=[dict(callsign=f.callsign, spawn_time_s=f.spawn_time_s, waypoints_m=f.waypoints_m.tolist(),
-                              desired_cas_mps=f.desired_cas_mps, route_index=f.route_index) for f in plan.flights],
-                routes=[r.tolist() for r in plan.routes], case=plan.case, seed=plan.seed, index=plan.index)
-
-
-def plan_from_json(d) -> airspace.EpisodePlan:
-    flights = tuple(airspace.Flight(callsign=f["callsign"], spawn_time_s=f["spawn_time_s"],
-                                    waypoints_m=np.array(f["waypoints_m"]), desired_cas_mps=f["desired_cas_mps"],
-                                    route_index=f["route_index"]) for f in d["flights"])
-    return airspace.EpisodePlan(case=d["case"], seed=d["seed"], index=d["index"],
-                                routes=tuple(np.array(r) for r in d["routes"]), flights=flights)
-
-
-# A process of its own for the BlueSky side: the SeparationEnv must be the first simulation of its process.
-FLY_ENV = r'''
-import json, sys, time
-import numpy as np
-ARGS = json.loads(sys.argv[1])
-_RESULT = {}
-def emit(**values):
-    _RESULT.update(values)
-from marl_sa.core.episode import EpisodeRules
-from marl_sa.envs.env import SeparationEnv
-from marl_sa.envs.types import EnvConfig
-from marl_sa.core import airspace
-''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
-config = EnvConfig(case=ARGS["case"], rules=EpisodeRules(**ARGS["controller"]))
-table = np.load(ARGS["table"])
-env = SeparationEnv(config, seed=ARGS["worker_seed"], workdir=ARGS["workdir"])
-rec = Recorder()
-update = env.tracker.update
-def logged(snap, **kw):
-    tick = update(snap, **kw)
-    for cs, cause in tick.removed.items():
-        rec.removal(tick.time_s, cs, cause)
-    return tick
-env.tracker.update = logged
-plan = plan_from_json(ARGS["plan"]) if ARGS["plan"] else None
-t_wall = time.perf_counter()
-env.reset(seed=ARGS["worker_seed"], options={"plan": plan} if plan else None)
-rec.state(env._sim.snapshot())
-rec.features(env.tick.callsigns, env.tick.ownship, env.tick.intruders, env.tick.mask)
-episode = None
-while len(rec.steps) < ARGS["max_steps"]:
-    t, acting = env.tick.time_s, env.tick.callsigns
-    out = env.step_arrays(table[[int(cs[2:]) for cs in acting], int(t)])
-    rec.step(t, acting, out.rewards, out.terminated, out.truncated)
-    if out.done:
-        episode = out.episode
-        break
-    rec.state(env._sim.snapshot())
-    rec.features(out.tick.callsigns, out.tick.ownship, out.tick.intruders, out.tick.mask)
-env.close()
-np.savez(ARGS["out"] + "/bluesky.npz", **rec.arrays())
-emit(episode=episode, wall_s=time.perf_counter() - t_wall)
-print("RESULT " + json.dumps(_RESULT, default=float))
-'''
-
-
 def fly_fast(worker_seed_of, seed, controller, plan, table, max_steps, case="training"):
-    """The fast side of FLY_ENV: FastVectorEnv(1, seed), whose worker seed is the BlueSky env's."""
+    """The fast side of tests/bluesky_scripts/fastsim_env.py: FastVectorEnv(1, seed), whose worker seed is the
+    BlueSky env's."""
     env = FastVectorEnv(1, seed, EnvConfig(case=case, rules=EpisodeRules(**controller)))
     assert env.seeds[0] == worker_seed_of
     rec = Recorder()
@@ -214,10 +115,11 @@ def compare_with_bluesky(bluesky_workdir, tmp_path, seed, controller, plan=None,
     worker_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
     table = action_table(3, 20000) if table is None else table
     np.save(tmp_path / "table.npy", table)
-    bs = run_python(FLY_ENV, cwd=tmp_path, timeout_s=900, args=dict(
+    bs = run_script("fastsim_env", cwd=tmp_path, timeout_s=900, args=dict(
         workdir=str(bluesky_workdir), out=str(tmp_path), worker_seed=worker_seed, controller=controller,
         plan=plan_to_json(plan) if plan is not None else None, table=str(tmp_path / "table.npy"),
-        max_steps=max_steps, case=case))
+        max_steps=max_steps, case=case))["main"]
+    assert "error" not in bs, bs["error"]
     ref = dict(np.load(tmp_path / "bluesky.npz"))
     fast, episode, fast_plan = fly_fast(worker_seed, seed, controller, plan, table, max_steps, case)
 
@@ -374,58 +276,9 @@ def test_constructed_events_fly_as_in_bluesky(bluesky_workdir, tmp_path):
     assert seen[4] == removals[2][0] + 1.0
 
 
-# The evaluation's BlueSky path: the plan's commands fed to the stack at their times, the MARLSA plugin advising
-# (a table of advisories, or a policy loaded with MARLSA POLICY), until every command is issued and the sky is empty.
-REPLAY = r'''
-from marl_sa.core import airspace
-''' + textwrap.dedent(inspect.getsource(Recorder)) + textwrap.dedent(inspect.getsource(plan_from_json)) + r'''
-plan = plan_from_json(ARGS["plan"])
-start()
-HOST.cfg = EpisodeRules(**ARGS["controller"])
-if ARGS["policy"]:
-    said = command("MARLSA POLICY " + ARGS["policy"])
-    assert "keeping policy" not in said, said
-else:
-    table = np.load(ARGS["table"])
-
-    class Table(advisor.Advisor):
-        name = "table"
-
-        def actions(self, tick):
-            return table[[int(cs[2:]) for cs in tick.callsigns], int(tick.time_s)]
-
-    HOST.advisor = Table()
-HOST.enabled = True
-HOST.reset()
-rec = Recorder()
-update = HOST.tracker.update
-def logged(snap, **kw):
-    tick = update(snap, **kw)
-    for cs, cause in tick.removed.items():
-        rec.removal(tick.time_s, cs, cause)
-    if tick.callsigns:
-        rec.features(tick.callsigns, tick.ownship, tick.intruders, tick.mask)
-    return tick
-HOST.tracker.update = logged
-cmds = [(f.spawn_time_s, c) for f in plan.flights for c in airspace.flight_commands(plan, f)]
-i, t_wall = 0, time.perf_counter()
-while True:
-    while i < len(cmds) and cmds[i][0] <= SIM.time_s():
-        sim.stack(cmds[i][1])
-        i += 1
-    SIM.step()
-    snap = sim.snapshot(plan.centre_lat_deg, plan.centre_lon_deg)
-    rec.state(snap)
-    rec.steps.append(snap.time_s)
-    if i == len(cmds) and snap.n == 0:
-        break
-np.savez(ARGS["out"] + "/bluesky.npz", **rec.arrays())
-emit(episode=HOST.tracker.summary(), wall_s=time.perf_counter() - t_wall)
-'''
-
-
 def replay_fast(plan, controller, table=None, policy=None):
-    """The fast side of REPLAY: FastVectorEnv(plugin_replay=True) with the same advisories."""
+    """The fast side of tests/bluesky_scripts/fastsim_plugin.py: FastVectorEnv(plugin_replay=True) with the same
+    advisories."""
     env = FastVectorEnv(1, 0, EnvConfig(case=plan.case, rules=EpisodeRules(**controller)), plans=[plan],
                         plugin_replay=True)
     model = checkpoint_policy(policy) if policy else None
@@ -460,7 +313,7 @@ def compare_with_plugin(run_bluesky, tmp_path, plan, controller, table=None, pol
     features, removals and the episode's metrics."""
     if table is not None:
         np.save(tmp_path / "table.npy", table)
-    bs = run_bluesky(REPLAY, timeout_s=1500, plan=plan_to_json(plan), controller=controller,
+    bs = run_bluesky("fastsim_plugin", timeout_s=1500, plan=plan_to_json(plan), controller=controller,
                      table=str(tmp_path / "table.npy"), policy=policy)
     ref = dict(np.load(tmp_path / "bluesky.npz"))
     fast, episode = replay_fast(plan, controller, table, policy)
@@ -514,27 +367,7 @@ def test_ec35_speed_response_matches_bluesky(run_bluesky):
     r = airspace.SECTOR_RADIUS_M
     a = np.radians(30.0)
     wps = np.array([[-r, 0.0], [r, 0.0]]) @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
-    flown = run_bluesky(r'''
-from marl_sa.core import geo
-wps = np.array(ARGS["wps"])
-lat, lon = geo.enu_to_latlon(wps[:, 0], wps[:, 1], 0.0, 0.0)
-SIM.reset(0, sim.SimSettings(dt_s=1.0))
-from marl_sa.core import airspace
-flight = airspace.Flight("AC000", 0.0, wps, 100 * KT)
-sim.stack(*airspace.flight_commands(airspace.EpisodePlan("training", 0, 0, (wps,), (flight,)), flight))
-schedule = {int(k): v for k, v in ARGS["schedule"].items()}
-rows = []
-for k in range(3000):
-    if k in schedule:
-        BS.traf.selspd[0] = schedule[k] * KT  # the autopilot's selected speed, as SPD writes it (no guard)
-        BS.traf.swvnavspd[0] = False
-    step()
-    tr = BS.traf
-    rows.append([float(x) for x in (tr.lat[0], tr.lon[0], tr.hdg[0], tr.tas[0], tr.cas[0], tr.swlnav[0])])
-    if not tr.swlnav[0]:
-        break
-emit(rows=rows)
-''', plugins=(), wps=wps.tolist(), schedule=schedule)
+    flown = run_bluesky("ec35_speed", plugins=(), wps=wps.tolist(), schedule=schedule)
     ref = np.array(flown["rows"])
 
     lat, lon = fastsim.geo.enu_to_latlon(wps[:, 0], wps[:, 1], 0.0, 0.0)

@@ -1,7 +1,8 @@
 """The MARLSA plugin in a real BlueSky: loading, timing, advisories, removals, metrics, log, bad input, headless.
 
-Each test runs its BlueSky in a fresh subprocess (conftest.run_bluesky); the checks happen here, on what the
-snippet emitted. Geometry is set up at the equator, where 1 NM is 1/60 degree of latitude to within 0.1 %.
+The BlueSky side is tests/bluesky_scripts/plugin.py, a section per test, all run in one fresh subprocess
+(conftest.run_sections); the checks happen here, on what each section emitted. Geometry is set up at the equator,
+where 1 NM is 1/60 degree of latitude to within 0.1 %.
 """
 
 from __future__ import annotations
@@ -29,30 +30,6 @@ SUBCOMMANDS = ("POLICY", "ON", "OFF", "DESIRED", "METRICS", "LOG", "STATUS", "RA
                "RESET", "HELP")
 
 
-LOADING = r'''
-emit(plugins=command("PLUGINS LIST"), help=command("MARLSA"))
-for dt in (1.0, 0.05, 0.3):
-    start(dt_s=dt)
-    sim.stack("CRE A1 EC35 0 0 90 1000 100")
-    step(round(10.0 / dt))
-    emit(**{f"dt_{dt}": dict(simt=BS.sim.simt, ticks=HOST.ticks, row=HOST.metrics_row(),
-                             warnings=sorted(HOST.warnings))})
-# The mvp baseline is BlueSky's own resolution: on with MARLSA ON, again after a reset, off with MARLSA OFF.
-start()
-reso = dict(loaded=command("MARLSA POLICY mvp"), before_on=sim.resolution_method())
-command("MARLSA ON")
-reso["on"] = sim.resolution_method()
-SIM.reset(0)  # BlueSky's reset switches its resolution off; MARLSA puts it back at its next cycle
-sim.stack("CRE A1 EC35 0 0 90 1000 100")
-reso["after_reset"] = sim.resolution_method()
-step(2)
-reso["next_cycle"] = sim.resolution_method()
-command("MARLSA OFF")
-reso["off"] = sim.resolution_method()
-emit(reso=reso)
-'''
-
-
 def test_plugin_loads_runs_once_per_second_and_prints_help(plugin_run):
     out, _ = plugin_run("loading")
     running = next(ln for ln in out["plugins"].splitlines() if "running" in ln.lower())
@@ -74,33 +51,6 @@ def test_plugin_loads_runs_once_per_second_and_prints_help(plugin_run):
     reso = out["reso"]
     assert "policy mvp loaded" in reso["loaded"] and reso["before_on"] == "OFF"
     assert (reso["on"], reso["after_reset"], reso["next_cycle"], reso["off"]) == ("MVP", "OFF", "MVP", "OFF")
-
-
-ADVISE = r'''
-def trace(n, callsigns):
-    rows = []
-    for _ in range(n):
-        step()
-        idx = {cs: k for k, cs in enumerate(BS.traf.id)}
-        rows.append([[float(BS.traf.cas[idx[c]]) / KT, float(BS.traf.selspd[idx[c]]) / KT] for c in callsigns])
-    return rows
-
-limits = {}
-for name, action, cre in (("dec", DECREASE, "CRE D1 EC35 0 0 90 1000 100;CRE F1 A320 1 0 90 FL100 250"),
-                          ("inc", INCREASE, "CRE D1 EC35 0 0 90 1000 100")):
-    start()
-    command("MARLSA ON")
-    HOST.advisor = Fixed(action)
-    sim.stack(cre)
-    step()
-    callsigns = list(BS.traf.id)
-    limits[name] = {cs: [float(BS.traf.perf.vmin[k]) / KT, float(BS.traf.perf.vmax[k]) / KT]
-                    for k, cs in enumerate(callsigns)}
-    sim.take_messages()
-    emit(**{name: trace(100, callsigns), name + "_messages": sim.take_messages(),
-            name + "_warnings": sorted(HOST.warnings)})
-emit(limits=limits)
-'''
 
 
 def test_advisories_change_cas_in_the_advised_direction_within_the_envelope(plugin_run):
@@ -132,36 +82,6 @@ def test_advisories_change_cas_in_the_advised_direction_within_the_envelope(plug
     assert not any("advisory cycle failed" in m for m in out["dec_messages"] + out["inc_messages"])
 
 
-REMOVALS = r'''
-start()  # advisories off: SPD keeps its say
-sim.stack(
-    # destination: a 2.2 km route
-    "CRE R_DEST EC35 0 0 90 1000 100", "ADDWPT R_DEST 0 0.02", "LNAV R_DEST ON",
-    # vectored off its one-leg route (HDG switches LNAV off) 20 km before its end: not an arrival
-    "CRE R_VEC EC35 1 0 90 1000 100", "ADDWPT R_VEC 1 0.2", "LNAV R_VEC ON",
-    # expected arrival + 20 min: one slowed to a hover with SPD, one whose desired CAS is 900 kt
-    "CRE R_ETA EC35 2 0 90 1000 100", "ADDWPT R_ETA 2 0.1", "LNAV R_ETA ON", "SPD R_ETA 0",
-    "CRE R_DES EC35 3 0 90 1000 100", "ADDWPT R_DES 3 0.72", "LNAV R_DES ON", "MARLSA DESIRED R_DES 900",
-    # NMAC: head-on at one altitude; and a pair passing 500 ft apart vertically (LoS, no NMAC)
-    "CRE N1 EC35 4 0 90 1000 100", "CRE N2 EC35 4 0.03 270 1000 100",
-    "CRE V1 EC35 5 0 90 1000 100", "CRE V2 EC35 5 0.03 270 1500 100",
-)
-step()
-first = {cs: dict(remaining_m=sim.route_remaining_m(cs), tas=float(BS.traf.tas[k]), cas=float(BS.traf.cas[k]))
-         for k, cs in enumerate(BS.traf.id) if cs.startswith("R_")}
-sim.stack("HDG R_VEC 180")
-gone, seen = {}, set(BS.traf.id)
-while BS.sim.simt < 1450:
-    step()
-    now = set(BS.traf.id)
-    for cs in seen - now:
-        gone[cs] = BS.sim.simt
-    seen = now
-command(f"MARLSA METRICS {ARGS['out']}/removals.csv")
-emit(first=first, gone=gone, left=sorted(seen), messages=sim.take_messages(), row=HOST.metrics_row())
-'''
-
-
 def test_each_removal_rule_fires_and_is_counted_by_cause(plugin_run):
     out, tmp_path = plugin_run("removals")
     gone = out["gone"]
@@ -185,32 +105,6 @@ def test_each_removal_rule_fires_and_is_counted_by_cause(plugin_run):
     assert int(row["nmacs"]) == 1
     assert int(row["aircraft"]) == 8 and int(row["density"]) == 8
     assert not any("advisory cycle failed" in m for m in out["messages"])
-
-
-METRICS = r'''
-start()
-command("MARLSA ON")
-HOST.advisor = Fixed(HOLD)
-emit(log_reply=command(f"MARLSA LOG {ARGS['out']}/log.csv"))
-off = 3.0 / 60.0  # 3 NM north
-sim.stack(
-    "CRE L1 EC35 0 0 90 1000 100", f"CRE L2 EC35 {off} {20 / 60} 270 1000 100",
-    # the same encounter 1500 ft apart vertically: never a loss of separation
-    "CRE U1 EC35 2 0 90 1000 100", f"CRE U2 EC35 {2 + off} {20 / 60} 270 2500 100",
-    "MARLSA DESIRED L1 80",
-)
-step()
-snap = SIM.snapshot()
-i, j = snap.index()["L1"], snap.index()["L2"]
-emit(rel_m=(snap.pos_m[j] - snap.pos_m[i]).tolist(), gs_mps=[float(np.hypot(*snap.vel_mps[k])) for k in (i, j)])
-los_s = []
-while BS.sim.simt < 600:
-    step()
-    if HOST.tracker.metrics.as_row()["los_time_s"] > len(los_s):
-        los_s.append(BS.sim.simt)
-command("MARLSA LOG OFF")
-emit(metrics_reply=command(f"MARLSA METRICS {ARGS['out']}/metrics.csv"), first_los_s=los_s[:1])
-'''
 
 
 def test_metrics_match_a_hand_count_and_the_log_has_every_aircraft_every_second(plugin_run):
@@ -250,44 +144,6 @@ def test_metrics_match_a_hand_count_and_the_log_has_every_aircraft_every_second(
     assert {r["removed"] for r in rows} == {""}
 
 
-BAD_INPUT = r'''
-import torch
-from marl_sa.rl import checkpoint
-from marl_sa.rl.policy import PolicyConfig, make_policy
-out = ARGS["out"]
-cfg1, cfg2 = PolicyConfig(), PolicyConfig(layers=2)
-checkpoint.save_policy(f"{out}/good", make_policy(cfg1), cfg1)
-rng = np.random.default_rng(0)
-for name in ("junk", "torn"):  # junk: garbage tensor bytes; torn: garbage header bytes
-    checkpoint.save_policy(f"{out}/{name}", make_policy(cfg1), cfg1)
-    suffix = "safetensors" if name == "junk" else "json"
-    open(f"{out}/{name}.{suffix}", "wb").write(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
-checkpoint.save_policy(f"{out}/two", make_policy(cfg2), cfg2)
-header = json.load(open(f"{out}/two.json"))
-header["config"]["layers"] = 1  # the weights of a 2-layer encoder under a 1-layer config
-json.dump(header, open(f"{out}/two.json", "w"))
-
-start()
-sim.stack("CRE A1 EC35 0 0 90 1000 100", "CRE B1 B744 1 0 90 FL200 250")
-step()
-replies = {}
-for line in ("MARLSA FROBNICATE", "MARLSA DESIRED", "MARLSA DESIRED A1", "MARLSA DESIRED A1 fast",
-             "MARLSA DESIRED A1 -5", "MARLSA DESIRED ZZ999 100", "MARLSA DESIRED A1 100 200",
-             "MARLSA METRICS", "MARLSA LOG", "MARLSA POLICY", "MARLSA RANGE", "MARLSA RANGE far",
-             "MARLSA RANGE -3", "MARLSA REMOVE MAYBE", "MARLSA HELP NOPE", f"MARLSA POLICY {out}/missing",
-             f"MARLSA POLICY {out}/junk", f"MARLSA POLICY {out}/torn", f"MARLSA POLICY {out}/two",
-             f"MARLSA LOG {out}/good.json/x.csv",
-             "MARLSA DESIRED A1,90", f"MARLSA POLICY {out}/good", "MARLSA ON", "MARLSA STATUS"):
-    t0 = BS.sim.simt
-    replies[line] = command(line)
-    step(3)
-    replies[line + " @"] = [BS.sim.simt - t0, len(BS.traf.id)]
-emit(replies=replies, desired_a1=HOST.tracker.desired("A1") / KT, policy=HOST.advisor.name)
-step(60)
-emit(after=sim.take_messages(), ticks=HOST.ticks, warnings=sorted(HOST.warnings), ntraf=len(BS.traf.id))
-'''
-
-
 def test_bad_input_gets_a_clear_message_and_the_simulation_goes_on(plugin_run):
     out, tmp_path = plugin_run("bad_input")
     replies = out["replies"]
@@ -325,17 +181,6 @@ def test_bad_input_gets_a_clear_message_and_the_simulation_goes_on(plugin_run):
     assert out["ntraf"] == 2 and out["ticks"] >= 60
 
 
-SCENARIO_QUIRKS = r'''
-start()
-HOST.advisor = Fixed(DECREASE)
-command("MARLSA ON")
-emit(ic=command(f"IC {ARGS['scn']}"))
-run_until(120)
-emit(messages=sim.take_messages(), ids=sorted(BS.traf.id), ticks=HOST.ticks, simt=BS.sim.simt,
-     row=HOST.metrics_row(), warnings=sorted(HOST.warnings))
-'''
-
-
 QUIRKS_SCN = [
     "# a scenario from an old Mac, with commands for plugins that are not loaded",
     "00:00:00.00>DT 1",
@@ -364,32 +209,6 @@ def test_scenario_with_cr_line_endings_and_other_plugins_commands(plugin_run):
     assert out["warnings"] == ["envelope:A320"]
 
 
-STOP_IN_LOS = r'''
-start()
-command("MARLSA ON")
-HOST.advisor = Fixed(DECREASE)
-replies = dict(on=command("MARLSA STOPLOS ON"), bad=command("MARLSA STOPLOS MAYBE"),
-               bad_seed=command("MARLSA SAMPLE ON x"), sample_on=command("MARLSA SAMPLE ON 7"),
-               sample_off=command("MARLSA SAMPLE OFF"))
-# Head-on, 5.5 NM apart, both slowing to a hover: they stop in LoS, short of NMAC. Then the same pair with the
-# rule off: they hover on.
-sim.stack(f"CRE S1 EC35 0 0 90 1000 100", f"CRE S2 EC35 0 {5.5 / 60} 270 1000 100")
-gone, seen = {}, {"S1", "S2"}
-while BS.sim.simt < 120:
-    step()
-    now = set(BS.traf.id)
-    for cs in seen - now:
-        gone[cs] = BS.sim.simt
-    seen = now
-replies["off"] = command("MARLSA STOPLOS OFF")
-sim.stack(f"CRE H1 EC35 1 0 90 1000 100", f"CRE H2 EC35 1 {5.5 / 60} 270 1000 100")
-step(120)
-command(f"MARLSA METRICS {ARGS['out']}/stop.csv")
-emit(replies=replies, gone=gone, left=sorted(BS.traf.id), cas={cs: float(BS.traf.cas[k]) for k, cs in
-     enumerate(BS.traf.id)}, messages=sim.take_messages())
-'''
-
-
 def test_case_c_early_termination_removes_aircraft_stopped_in_los(plugin_run):
     out, tmp_path = plugin_run("stop_in_los")
     replies = out["replies"]
@@ -413,9 +232,7 @@ def plugin_run(bluesky_workdir, tmp_path_factory):
     out = tmp_path_factory.mktemp("plugin")
     scn = out / "quirks.scn"
     scn.write_bytes("\r".join(QUIRKS_SCN).encode() + b"\r")  # CR line endings only
-    sections = dict(loading=LOADING, advise=ADVISE, removals=REMOVALS, metrics=METRICS, quirks=SCENARIO_QUIRKS,
-                    bad_input=BAD_INPUT, stop_in_los=STOP_IN_LOS)
-    results = run_sections(sections, workdir=bluesky_workdir, out=out, timeout_s=300, scn=str(scn))
+    results = run_sections("plugin", workdir=bluesky_workdir, out=out, timeout_s=300, scn=str(scn))
 
     def get(name):
         result = results.get(name, {})

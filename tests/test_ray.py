@@ -292,35 +292,15 @@ def test_rllib_ppo_runs_a_few_iterations_on_the_separation_env(local_ray, bluesk
     assert iterations[-1]["agents_seen"] >= 3
 
 
-RLLIB_TIME_LIMIT = r"""
-import json, sys
-ARGS = json.loads(sys.argv[1])
-sys.path.insert(0, ARGS["experiments"])
-from rllib_ppo import make_env
-
-env = make_env(dict(case="training", max_episode_s=ARGS["limit_s"], seed=0, workdir=ARGS["workdir"]))
-assert env.possible_agents == env.par_env.possible_agents
-spaces = sorted(env.observation_spaces) == sorted(env.action_spaces) == sorted(env.possible_agents)
-obs, _ = env.reset(seed=0)
-while True:
-    obs, rewards, terminated, truncated, infos = env.step({a: 1 for a in env.agents})
-    if terminated["__all__"] or truncated["__all__"]:
-        break
-flags = {a: (terminated[a], truncated[a]) for a in terminated if a != "__all__"}
-plain = all(terminated[a] for a in flags) or all(truncated[a] for a in flags)
-print("RESULT " + json.dumps(dict(flags=flags, all=[terminated["__all__"], truncated["__all__"]], plain=plain,
-                                  spaces=spaces, agents=env.agents)))
-"""
-
-
 @pytest.mark.slow
 def test_the_rllib_adapter_ends_an_episode_whose_last_second_removes_and_truncates(tmp_path, bluesky_workdir):
-    from .conftest import run_python
+    from .conftest import run_script
 
     # Seed 0 of the training sector, every aircraft holding: at 1,879 s two aircraft are removed, three fly on.
-    got = run_python(RLLIB_TIME_LIMIT, cwd=tmp_path, args=dict(limit_s=1879.0, workdir=str(bluesky_workdir),
-                                                                 experiments=str(REPO / "experiments")),
-                     timeout_s=600)
+    got = run_script("rllib_time_limit", cwd=tmp_path, timeout_s=600,
+                     args=dict(limit_s=1879.0, workdir=str(bluesky_workdir), experiments=str(REPO / "experiments")))
+    got = got["main"]
+    assert "error" not in got, got["error"]
     removed = sorted(a for a, (term, trunc) in got["flags"].items() if term)
     truncated = sorted(a for a, (term, trunc) in got["flags"].items() if trunc)
     assert removed and len(truncated) == 3, got["flags"]

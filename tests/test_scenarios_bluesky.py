@@ -1,7 +1,7 @@
 """The committed .scn files fly in a real, stock BlueSky: aircraft appear at their spawn times, follow their
 waypoints at their desired CAS and leave the route end.
 
-BlueSky is a process-wide singleton, so it runs in a subprocess (the script below) that loads each file
+BlueSky is a process-wide singleton, so it runs in a subprocess (tests/bluesky_scripts/fly_scn.py) that loads each file
 with ``IC``, steps at ``DT 1`` and prints what it saw as JSON; the checks against the plan happen here.
 Its workdir (navdata cache, output, settings) lives in tmp_path.
 """
@@ -20,55 +20,6 @@ from marl_sa.core.geo import latlon_to_enu
 from marl_sa.core.units import KT_TO_MPS
 
 REPO = Path(__file__).resolve().parents[1]
-
-FLY_SCRIPT = r'''
-import json, sys, time
-args = json.loads(sys.argv[1])
-t_init = time.perf_counter()
-import bluesky as bs
-bs.init(mode="sim", detached=True, workdir=args["workdir"])
-init_s = time.perf_counter() - t_init
-echoes = []  # detached, replies go to bs.net.send, a no-op: keep them to see every command was accepted
-bs.net.send = lambda topic, data=None, *a, **k: echoes.append(str(data.get("text", ""))) if topic == "ECHO" else None
-KT, FT = 1852.0 / 3600.0, 0.3048
-results = []
-for job in args["jobs"]:
-    t_wall = time.perf_counter()
-    echoes.clear()
-    bs.stack.stack("IC " + job["path"])
-    bs.sim.step()  # runs IC, which resets the simulation (and its DT) and queues the file's commands
-    bs.stack.stack("DT 1")
-    seen, steps = {}, 0
-    while bs.sim.simt < job["max_sim_s"]:
-        bs.sim.step()
-        steps += 1
-        t = bs.sim.simt
-        for i, acid in enumerate(bs.traf.id):
-            route = bs.traf.ap.route[i]
-            rec = seen.get(acid)
-            if rec is None:
-                rec = seen[acid] = dict(appear_s=t, lnav_at_spawn=bool(bs.traf.swlnav[i]), nwp=route.nwp,
-                                        track=[], cas_kt=[], alt_ft=[], wp_switch=[], iactwp=route.iactwp)
-            pos = [float(bs.traf.lat[i]), float(bs.traf.lon[i])]
-            if route.iactwp != rec["iactwp"]:
-                rec["iactwp"] = route.iactwp
-                rec["wp_switch"].append([t, route.iactwp, *pos])
-            if "finish_s" not in rec:
-                if round(t) % job["sample_s"] == 0:
-                    rec["track"].append([t, *pos])
-                    rec["cas_kt"].append(float(bs.traf.cas[i]) / KT)
-                    rec["alt_ft"].append(float(bs.traf.alt[i]) / FT)
-                if not bs.traf.swlnav[i] and route.iactwp == route.nwp - 1:
-                    rec["finish_s"], rec["finish_pos"] = t, pos
-            elif t >= rec["finish_s"] + job["after_finish_s"] and "after_pos" not in rec:
-                rec["after_pos"] = pos
-                bs.stack.stack("DEL " + acid)
-        if bs.traf.ntraf == 0 and not bs.stack.get_scendata()[0]:
-            break
-    results.append(dict(path=job["path"], aircraft=seen, end_sim_s=bs.sim.simt, steps=steps, echoes=list(echoes),
-                        wall_s=time.perf_counter() - t_wall))
-print("RESULT " + json.dumps(dict(init_s=init_s, results=results)))
-'''
 
 SAMPLE_S = 10
 AFTER_FINISH_S = 60
@@ -91,8 +42,7 @@ def fly(tmp_path, plans, timeout_s=600):
         for plan in plans
     ]
     (tmp_path / "bluesky").mkdir()
-    script = tmp_path / "fly.py"
-    script.write_text(FLY_SCRIPT)
+    script = REPO / "tests" / "bluesky_scripts" / "fly_scn.py"
     arg = json.dumps(dict(workdir=str(tmp_path / "bluesky"), jobs=jobs))
     proc = subprocess.run([sys.executable, str(script), arg], capture_output=True, text=True, cwd=tmp_path,
                           timeout=timeout_s)

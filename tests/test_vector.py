@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from marl_sa.core.obs_spec import INTRUDER_DIM
 from marl_sa.envs.types import EnvConfig, WorkerError
 from marl_sa.envs.vector import VectorEnv
-from tests.test_env import PRELUDE, REPO, collect, start_python
+from tests.test_env import REPO, collect, start_script
 
 N_STEPS = 240
 MAX_EPISODE_S = 150.0  # short episodes: every environment truncates and resets within N_STEPS
@@ -34,51 +35,6 @@ def workdir(tmp_path_factory):
 def rule_actions(callsigns, t: int) -> np.ndarray:
     """Actions that both sides can compute from (callsign, step) alone: the two runs need no exchange."""
     return np.array([(int(cs[2:]) + t) % 3 for cs in callsigns], dtype=np.int64)
-
-
-SINGLE_SCRIPT = r'''
-import numpy as np
-from marl_sa.envs.env import SeparationEnv
-from marl_sa.envs.types import EnvConfig
-
-def rule(cs, t):
-    return (int(cs[2:]) + t) % 3
-
-arrays = {}
-for k, seed in enumerate(ARGS["seeds"]):
-    # One BlueSky for both, one after the other: each env is reset (with its seed), which clears the sky.
-    env = SeparationEnv(EnvConfig(max_episode_s=ARGS["max_episode_s"]), seed=seed, workdir=ARGS["workdir"])
-    obs, _ = env.reset(seed=seed)
-    episode = 0
-    def record(t, obs, extra={}):
-        agents = list(env.agents)
-        arrays[f"{k}/{t}/callsigns"] = np.array(agents, dtype="U8")
-        arrays[f"{k}/{t}/episode"] = np.array(episode)
-        for key in ("ownship", "intruders", "mask"):
-            shape = env.observation_space("AC000")[key].shape
-            arrays[f"{k}/{t}/{key}"] = np.stack([obs[a][key] for a in agents]) if agents else np.zeros((0, *shape))
-        for key, value in extra.items():
-            arrays[f"{k}/{t}/{key}"] = value
-    record(0, obs)
-    for t in range(ARGS["n_steps"]):
-        acting = list(env.agents)
-        obs, rew, term, trunc, info = env.step({a: rule(a, t) for a in acting})
-        extra = dict(rewards=np.array([rew[a] for a in acting]), terminated=np.array([term[a] for a in acting]),
-                     truncated=np.array([trunc[a] for a in acting]))
-        truncated_agents = [a for a in acting if trunc[a]]
-        if truncated_agents:
-            extra["final_callsigns"] = np.array(truncated_agents, dtype="U8")
-            extra["final_ownship"] = np.stack([obs[a]["ownship"] for a in truncated_agents])
-            extra["final_intruders"] = np.stack([obs[a]["intruders"] for a in truncated_agents])
-            extra["final_mask"] = np.stack([obs[a]["mask"] for a in truncated_agents])
-        if not env.agents:  # what the vector worker does: the next episode at once, the env's own stream
-            obs, _ = env.reset()
-            episode += 1
-        record(t + 1, obs, extra)
-    env.close()  # one live SeparationEnv per process: the next seed's env after this one
-np.savez(ARGS["out"], **arrays)
-emit(dict(ok=True))
-'''
 
 
 def run_vector(vec: VectorEnv):
@@ -161,7 +117,7 @@ def test_batch_matches_single_envs_row_for_row(tmp_path, workdir):
     before = my_children()
     vec = VectorEnv(2, seed=2024, config=config, workdir=workdir)
     # The single environments replay the same seeds in a subprocess, at the same time.
-    single = start_python(SINGLE_SCRIPT, dict(seeds=vec.seeds, n_steps=N_STEPS, max_episode_s=MAX_EPISODE_S,
+    single = start_script("vector_single", dict(seeds=vec.seeds, n_steps=N_STEPS, max_episode_s=MAX_EPISODE_S,
                                               workdir=str(tmp_path / "single"), out=str(tmp_path / "single.npz")))
     try:
         assert vec.seeds == [int(s) for s in np.random.SeedSequence(2024).generate_state(2)]
@@ -175,7 +131,7 @@ def test_batch_matches_single_envs_row_for_row(tmp_path, workdir):
 
     n_finals = 0
     for t, batch in enumerate(batches):
-        assert batch.intruders.shape[1:] == (batch.mask.shape[1], 7) and batch.intruders.dtype == np.float32
+        assert batch.intruders.shape[1:] == (batch.mask.shape[1], INTRUDER_DIM) and batch.intruders.dtype == np.float32
         assert not batch.intruders[~batch.mask].any(), "padding is zeros"
         for k in range(2):
             rows = rows_of(batch, k)
@@ -280,23 +236,10 @@ def test_worker_failure_is_reported_with_its_traceback(tmp_path):
     assert_gone(vec.pids)
 
 
-PARENT_SCRIPT = r'''
-import os, time
-from marl_sa.envs.vector import VectorEnv
-if __name__ == "__main__":
-    vec = VectorEnv(2, seed=1, workdir=ARGS["workdir"])
-    vec.reset()
-    print("PIDS", *vec.pids, flush=True)
-    time.sleep(600)
-'''
-
-
 @pytest.mark.slow
 def test_workers_exit_when_the_parent_is_killed(tmp_path, workdir):
-    script = tmp_path / "parent.py"
-    script.write_text(PRELUDE + PARENT_SCRIPT)
-    parent = subprocess.Popen([sys.executable, str(script), json.dumps(dict(workdir=str(workdir)))],
-                              stdout=subprocess.PIPE, text=True, cwd=REPO)
+    parent = subprocess.Popen([sys.executable, "-m", "tests.bluesky_scripts.vector_parent",
+                               json.dumps(dict(workdir=str(workdir)))], stdout=subprocess.PIPE, text=True, cwd=REPO)
     try:
         line = parent.stdout.readline()
         assert line.startswith("PIDS"), line
@@ -309,28 +252,11 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path, workdir):
         parent.kill()
 
 
-STOPPED_CHILD_SCRIPT = r'''
-import os, signal, sys, time
-from marl_sa.procs import die_with_parent
-parent = os.getpid()
-read, write = os.pipe()
-child = os.fork()
-if child == 0:
-    die_with_parent(parent)
-    os.write(write, b"x")
-    os.kill(os.getpid(), signal.SIGSTOP)  # deaf from here on: no pipe read, no EOF noticed
-    os._exit(0)
-os.read(read, 1)
-print("CHILD", child, flush=True)
-time.sleep(600)
-'''
-
-
 def test_a_worker_that_reads_no_pipe_dies_with_its_parent(tmp_path):
     """A worker starting BlueSky reads no pipe for seconds; the parent-death signal ends it all the same
     (here a stopped process, which nothing but SIGKILL ends)."""
-    parent = subprocess.Popen([sys.executable, "-c", STOPPED_CHILD_SCRIPT], stdout=subprocess.PIPE, text=True,
-                              cwd=REPO)
+    parent = subprocess.Popen([sys.executable, "-m", "tests.bluesky_scripts.stopped_child"], stdout=subprocess.PIPE,
+                              text=True, cwd=REPO)
     try:
         line = parent.stdout.readline()
         assert line.startswith("CHILD"), line
@@ -363,85 +289,13 @@ def test_idle_workers_block_after_their_spin(workdir):
     assert max(spent) < 0.2, spent
 
 
-IN_PROCESS_SCRIPT = r'''
-import multiprocessing as mp
-import numpy as np
-from marl_sa.envs.env import SeparationEnv
-from marl_sa.envs.types import EnvConfig
-from marl_sa.adapter.sim import BlueSkyError
-from marl_sa.envs.vector import VectorEnv
-from marl_sa.envs.types import WorkerError
-
-def rule(callsigns, t):
-    return np.array([(int(cs[2:]) + t) % 3 for cs in callsigns], dtype=np.int64)
-
-def refused(make):
-    try:
-        make()
-    except BlueSkyError as exc:
-        return str(exc)
-    return None
-
-if __name__ == "__main__":
-    config = EnvConfig(max_episode_s=ARGS["max_episode_s"])
-    vec = VectorEnv(2, seed=2024, config=config, workdir=ARGS["workdir"], in_process=True)
-    n_pids = len(vec.pids)
-    arrays = {}
-    batch = vec.reset()
-    def record(t, b, out=None):
-        for key in ("ownship", "intruders", "mask", "env_index", "episode"):
-            arrays[f"{t}/{key}"] = getattr(b, key)
-        arrays[f"{t}/callsigns"] = np.array(b.callsigns, dtype="U8")
-        if out is not None:
-            for key in ("rewards", "terminated", "truncated"):
-                arrays[f"{t}/{key}"] = getattr(out, key)
-            arrays[f"{t}/final_callsigns"] = np.array(out.final.callsigns, dtype="U8")
-            for key in ("ownship", "intruders", "mask", "env_index", "episode"):
-                arrays[f"{t}/final_{key}"] = getattr(out.final, key)
-            arrays[f"{t}/episodes"] = np.array([(e["env"], e["episode"]) for e in out.episodes]).reshape(-1, 2)
-    record(0, batch)
-    for t in range(ARGS["n_steps"]):
-        out = vec.step(rule(batch.callsigns, t))
-        batch = out.batch
-        record(t + 1, batch, out)
-    while_held = refused(lambda: SeparationEnv(config, seed=0, workdir=ARGS["workdir"]))
-    vec.close()
-    again = VectorEnv(1, seed=5, config=config, workdir=ARGS["workdir"], in_process=True)  # released by close
-    b = again.reset()
-    def boom(actions):
-        raise RuntimeError("boom in the in-process env")
-    again._local.env.step_arrays = boom
-    try:
-        again.step(np.ones(len(b.callsigns), np.int64))
-        failure = None
-    except WorkerError as exc:
-        failure = str(exc)
-    try:
-        again.step(np.ones(len(b.callsigns), np.int64))
-        refused_after = None
-    except WorkerError as exc:
-        refused_after = str(exc)
-    again.close()
-    from marl_sa.adapter import sim
-    sim.Simulation(ARGS["workdir"], plugins=())  # shared from now on, as an evaluation worker's is
-    after_shared = refused(lambda: VectorEnv(2, seed=1, config=config, workdir=ARGS["workdir"], in_process=True))
-    np.savez(ARGS["out"], **arrays)
-    emit(dict(n_pids=n_pids, while_held=while_held, failure=failure, refused_after=refused_after,
-              after_shared=after_shared,
-              children=len(mp.active_children())))
-'''
-
-
 @pytest.mark.slow
 def test_in_process_environment_gives_the_same_batches(tmp_path, workdir):
     """Environment 0 in the parent (``in_process``) steps the same streams as a worker would: batches,
     rewards, flags and final rows equal to a workers-only VectorEnv's. The parent's BlueSky is held while it
     runs (a SeparationEnv is refused), given back by close(), and refused where BlueSky was shared before."""
-    script = tmp_path / "in_process.py"
-    script.write_text(PRELUDE + IN_PROCESS_SCRIPT)
     args = dict(workdir=str(workdir), n_steps=N_STEPS, max_episode_s=MAX_EPISODE_S, out=str(tmp_path / "in.npz"))
-    proc = subprocess.Popen([sys.executable, str(script), json.dumps(args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    proc = start_script("vector_in_process", args)
     vec = VectorEnv(2, seed=2024, config=EnvConfig(max_episode_s=MAX_EPISODE_S), workdir=workdir)
     try:
         batches, steps = run_vector(vec)
