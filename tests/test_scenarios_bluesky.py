@@ -128,6 +128,7 @@ def busiest(plans):
 
 
 @pytest.mark.slow
+@pytest.mark.bluesky
 def test_committed_scenarios_fly_in_bluesky(tmp_path):
     plans = committed_plans(shortest_with_two_or_more)
     results, init_s = fly(tmp_path, plans)
@@ -136,6 +137,7 @@ def test_committed_scenarios_fly_in_bluesky(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.bluesky
 def test_busiest_committed_scenarios_fly_in_bluesky(tmp_path):
     plans = committed_plans(busiest)
     results, init_s = fly(tmp_path, plans)
