@@ -969,3 +969,10 @@ def test_fast_backend_agrees_with_bluesky_for_the_shipped_policy_on_every_case(t
     said = capsys.readouterr()
     assert code == E.EXIT_OK, said.err
     assert len(rows) == 24 and "cross-check: 8 of 8 episodes agree with BlueSky" in said.out
+
+
+def test_the_summary_columns_follow_the_policy_order_not_the_finish_order():
+    from marl_sa.evaluation.cli import column_order
+
+    rows = [{"policy": "tf"}, {"policy": "old"}, {"policy": "none"}, {"policy": "tf"}]
+    assert column_order(["none", "tf", "never-flown"], rows) == ["none", "tf", "old"]

@@ -468,7 +468,7 @@ def evaluate(args) -> int:
         if progress is not None:
             progress.close()
     rows = read_rows(rows_path)
-    write_summary(out, rows)
+    write_summary(out, rows, policies=column_order([p.tag for p in policies], rows))
     print(f"{run.done} episodes run ({run.failed} failed); {rows_path}, {out / 'summary.md'}"
           + (": the status column says why; --retry-failed reruns them" if run.failed else ""))
     if interrupted:
@@ -514,6 +514,14 @@ def compare(folder: str, a: str, b: str) -> int:
               f"{r['pairs']} | " + " | ".join(cells) + " |")
     print(f"\n{csv_path}")
     return EXIT_OK
+
+
+def column_order(tags: Sequence[str], rows: Sequence[dict]) -> list[str]:
+    """The summary's policy columns: the --policy order, then any other policy a resumed episodes.csv holds
+    (in the order its rows give them), so that the columns do not follow the order the workers finished in."""
+    present = list(dict.fromkeys(r["policy"] for r in rows))
+    first = [t for t in dict.fromkeys(tags) if t in present]
+    return first + [p for p in present if p not in first]
 
 
 def merge(dirs: Sequence[str], out: str, renames: Sequence[str] = ()) -> int:
