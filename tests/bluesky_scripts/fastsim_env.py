@@ -22,15 +22,7 @@ def main():
     table = np.load(ARGS["table"])
     env = SeparationEnv(config, seed=ARGS["worker_seed"], workdir=ARGS["workdir"])
     rec = Recorder()
-    update = env.tracker.update
-
-    def logged(snap, **kw):
-        tick = update(snap, **kw)
-        for cs, cause in tick.removed.items():
-            rec.removal(tick.time_s, cs, cause)
-        return tick
-
-    env.tracker.update = logged
+    rec.watch(env.tracker)
     plan = plan_from_json(ARGS["plan"]) if ARGS["plan"] else None
     t_wall = time.perf_counter()
     env.reset(seed=ARGS["worker_seed"], options={"plan": plan} if plan else None)

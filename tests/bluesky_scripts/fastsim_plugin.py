@@ -37,17 +37,7 @@ def main():
     HOST.enabled = True
     HOST.reset()
     rec = Recorder()
-    update = HOST.tracker.update
-
-    def logged(snap, **kw):
-        tick = update(snap, **kw)
-        for cs, cause in tick.removed.items():
-            rec.removal(tick.time_s, cs, cause)
-        if tick.callsigns:
-            rec.features(tick.callsigns, tick.ownship, tick.intruders, tick.mask)
-        return tick
-
-    HOST.tracker.update = logged
+    rec.watch(HOST.tracker, features=True)
     cmds = [(f.spawn_time_s, c) for f in plan.flights for c in airspace.flight_commands(plan, f)]
     i, t_wall = 0, time.perf_counter()
     while True:

@@ -24,6 +24,19 @@ from tests.bluesky_scripts.harness import (
 )
 
 
+def fly_noting_removals(until_s: float, seen: set[str]) -> tuple[dict[str, float], set[str]]:
+    """Step to ``until_s``: the sim time at which each aircraft of ``seen`` (or created since) left, and those
+    still flying."""
+    gone: dict[str, float] = {}
+    while BS.sim.simt < until_s:
+        step()
+        now = set(BS.traf.id)
+        for cs in seen - now:
+            gone[cs] = BS.sim.simt
+        seen = now
+    return gone, seen
+
+
 def loading():
     emit(plugins=command("PLUGINS LIST"), help=command("MARLSA"))
     for dt in (1.0, 0.05, 0.3):
@@ -91,13 +104,7 @@ def removals():
     first = {cs: dict(remaining_m=sim.route_remaining_m(cs), tas=float(BS.traf.tas[k]), cas=float(BS.traf.cas[k]))
              for k, cs in enumerate(BS.traf.id) if cs.startswith("R_")}
     sim.stack("HDG R_VEC 180")
-    gone, seen = {}, set(BS.traf.id)
-    while BS.sim.simt < 1450:
-        step()
-        now = set(BS.traf.id)
-        for cs in seen - now:
-            gone[cs] = BS.sim.simt
-        seen = now
+    gone, seen = fly_noting_removals(1450, set(BS.traf.id))
     command(f"MARLSA METRICS {ARGS['out']}/removals.csv")
     emit(first=first, gone=gone, left=sorted(seen), messages=sim.take_messages(), row=HOST.metrics_row())
 
@@ -183,13 +190,7 @@ def stop_in_los():
     # Head-on, 5.5 NM apart, both slowing to a hover: they stop in LoS, short of NMAC. Then the same pair with the
     # rule off: they hover on.
     sim.stack("CRE S1 EC35 0 0 90 1000 100", f"CRE S2 EC35 0 {5.5 / 60} 270 1000 100")
-    gone, seen = {}, {"S1", "S2"}
-    while BS.sim.simt < 120:
-        step()
-        now = set(BS.traf.id)
-        for cs in seen - now:
-            gone[cs] = BS.sim.simt
-        seen = now
+    gone, _ = fly_noting_removals(120, {"S1", "S2"})
     replies["off"] = command("MARLSA STOPLOS OFF")
     sim.stack("CRE H1 EC35 1 0 90 1000 100", f"CRE H2 EC35 1 {5.5 / 60} 270 1000 100")
     step(120)

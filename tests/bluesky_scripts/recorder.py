@@ -49,6 +49,20 @@ class Recorder:
     def removal(self, t, callsign, cause):
         self.removals.append((float(t), int(callsign[2:]), CAUSES.index(cause)))
 
+    def watch(self, tracker, features: bool = False) -> None:
+        """Record every removal (and with ``features`` every tick's features) that ``tracker.update`` decides."""
+        update = tracker.update
+
+        def logged(snap, **kw):
+            tick = update(snap, **kw)
+            for cs, cause in tick.removed.items():
+                self.removal(tick.time_s, cs, cause)
+            if features and tick.callsigns:
+                self.features(tick.callsigns, tick.ownship, tick.intruders, tick.mask)
+            return tick
+
+        tracker.update = logged
+
     def arrays(self):
         def arr(rows, width):
             return np.array(rows, dtype=np.float64).reshape(-1, width)
