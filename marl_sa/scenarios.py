@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from marl_sa.core.airspace import CASES, GENERATOR_VERSION, plan_episode, scn_filename, to_scn
-from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError
+from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError, fail
 
 # The paper scores 1000 episodes per case; 100 times that is more than any run needs (its size on disk:
 # docs/performance.md). A mistyped count beyond it would fill the disk, one file at a time, unannounced.
@@ -73,11 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         _check_out_dir(args.out)
         paths = write_set(args.case, args.episodes, args.seed, args.out)
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(e, EXIT_USAGE)
     except OSError as e:
-        print(f"error: writing to --out {args.out} failed ({e.strerror}): check the folder", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(f"writing to --out {args.out} failed ({e.strerror}): check the folder", EXIT_USAGE)
     print(f"wrote {len(paths)} {args.case} scenarios (seed {args.seed}) to {args.out}")
     return 0
 

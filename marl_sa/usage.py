@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 EXIT_USAGE = 2
 
@@ -16,3 +17,9 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")
+
+
+def fail(message: object, code: int) -> int:
+    """Say ``error: message`` in one line on stderr; return ``code``, the exit status for the caller to return."""
+    print(f"error: {message}", file=sys.stderr)
+    return code

@@ -91,9 +91,10 @@ from marl_sa.evaluation.tables import (
 from marl_sa.procs import clip
 from marl_sa.rl.policy_file import CheckpointError, check_policy
 from marl_sa.scenarios import MAX_EPISODES, write_set
-from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError
+from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError, fail
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130  # and EXIT_USAGE (2), marl_sa.usage's
+PROG = "python -m marl_sa.evaluate"
 MAX_TIME_LIMIT_S = 7 * 24 * 3600.0  # a week of simulated time: beyond any scenario, within any clock's range
 WORKERS_PER_CORE_MAX = 4  # each worker is a BlueSky of a few hundred MB at full speed on a core
 TRACKS_AUTO_MAX = 50  # tracks are on by default for batches of up to this many episodes
@@ -552,7 +553,7 @@ def merge(dirs: Sequence[str], out: str, renames: Sequence[str] = ()) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="python -m marl_sa.evaluate", description=__doc__,
+    p = OneLineParser(prog=PROG, description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", nargs="+", action="extend", metavar="POLICY",
                    help="none, mvp, a checkpoint (.safetensors of python -m marl_sa.train, or its run folder), "
@@ -614,28 +615,34 @@ def build_parser() -> argparse.ArgumentParser:
                         "every node")
     p.add_argument("--merge", nargs="+", metavar="DIR", help="merge these evaluation folders into --out instead "
                    "(same as the merge subcommand)")
-    p.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
-                   help="with --merge: rename a policy column (rename several to one to pool them)")
+    _add_rename(p, "with --merge: ")
     return p
 
 
+def _add_rename(p: argparse.ArgumentParser, when: str = "") -> None:
+    """Add merge's --rename of policy columns; ``when`` opens its help where it applies only with another option."""
+    p.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
+                   help=f"{when}rename a policy column (rename several to one name to pool them)")
+
+
+def _subcommand_parser(name: str, description: str) -> OneLineParser:
+    return OneLineParser(prog=f"{PROG} {name}", description=description)
+
+
 def build_merge_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="python -m marl_sa.evaluate merge",
-                       description="Put several evaluation folders side by side: one episodes.csv (with a "
-                       "source column) and one summary. Rows are not deduplicated: pooling the same "
-                       "scenarios evaluated with several weight seeds is the point of --rename.")
+    p = _subcommand_parser("merge", "Put several evaluation folders side by side: one episodes.csv (with a source "
+                          "column) and one summary. Rows are not deduplicated: pooling the same scenarios evaluated "
+                          "with several weight seeds is the point of --rename.")
     p.add_argument("dirs", nargs="+", metavar="DIR")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
-                   help="rename a policy column (rename several to one name to pool them)")
+    _add_rename(p)
     return p
 
 
 def build_compare_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="python -m marl_sa.evaluate compare",
-                       description="Policy A minus policy B on the episodes both flew ok in one evaluation folder: "
-                       "the mean difference in NMACs, speed adherence and LoS time per case and overall, with a 95% "
-                       "bootstrap interval over the paired scenarios. Writes DIR/compare-A-vs-B.csv.")
+    p = _subcommand_parser("compare", "Policy A minus policy B on the episodes both flew ok in one evaluation "
+                          "folder: the mean difference in NMACs, speed adherence and LoS time per case and overall, "
+                          "with a 95% bootstrap interval over the paired scenarios. Writes DIR/compare-A-vs-B.csv.")
     p.add_argument("dir", metavar="DIR", help="an evaluation folder (its episodes.csv)")
     p.add_argument("a", metavar="A", help="a policy column of DIR")
     p.add_argument("b", metavar="B", help="another policy column of DIR")
@@ -658,13 +665,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError("--policy is required (none, mvp or a checkpoint)")
         return evaluate(args)
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(e, EXIT_USAGE)
     except RuntimeError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_FAILED
+        return fail(e, EXIT_FAILED)
     except OSError as e:  # --out a file or under one, a folder one cannot write to
         if e.filename is None:  # not about a file or folder
             raise
-        print(f"error: cannot write {e.filename}: {e.strerror}: give an --out you can write to", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(f"cannot write {e.filename}: {e.strerror}: give an --out you can write to", EXIT_USAGE)
