@@ -169,6 +169,19 @@ def _to_numpy(x) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- the loss
 
 
+class LossInputs(NamedTuple):
+    """One minibatch's inputs to the PPO loss, each [n]: what the policy being updated gives for the stored
+    transitions, and what the rollout stored."""
+
+    new_log_prob: torch.Tensor  # log pi(a | s), the policy being updated
+    old_log_prob: torch.Tensor  # log pi_old(a | s), the rollout's
+    advantages: torch.Tensor
+    new_values: torch.Tensor  # V(s), the critic being updated
+    old_values: torch.Tensor  # V_old(s), the rollout's
+    returns: torch.Tensor
+    entropy: torch.Tensor  # of pi(. | s)
+
+
 def ppo_loss(
     new_log_prob: torch.Tensor,
     old_log_prob: torch.Tensor,
@@ -188,32 +201,17 @@ def ppo_loss(
     stats (detached 0-d tensors): loss, policy_loss, value_loss, entropy, approx_kl
     (mean((r - 1) - log r), Schulman's low-variance estimator), clip_fraction (share with |r - 1| > eps).
     """
-    policy_part, value_part, stats = ppo_loss_parts(new_log_prob, old_log_prob, advantages, new_values, old_values,
-                                                    returns, entropy, cfg)
+    inputs = LossInputs(new_log_prob, old_log_prob, advantages, new_values, old_values, returns, entropy)
+    policy_part, value_part, stats = ppo_loss_parts(inputs, cfg)
     return policy_part + value_part, stats
 
 
-def ppo_loss_parts(
-    new_log_prob: torch.Tensor,
-    old_log_prob: torch.Tensor,
-    advantages: torch.Tensor,
-    new_values: torch.Tensor,
-    old_values: torch.Tensor,
-    returns: torch.Tensor,
-    entropy: torch.Tensor,
-    cfg: PPOConfig,
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+def ppo_loss_parts(inputs: LossInputs, cfg: PPOConfig) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
     """`ppo_loss` as its actor part (policy_loss - ent_coef * entropy), its critic part (vf_coef *
     value_loss) and the stats: the parts apart, for a gradient clipped per part (critic_grad)."""
+    new_log_prob, old_log_prob, advantages, new_values, old_values, returns, entropy = inputs
     n = new_log_prob.shape
-    for name, x in (
-        ("old_log_prob", old_log_prob),
-        ("advantages", advantages),
-        ("new_values", new_values),
-        ("old_values", old_values),
-        ("returns", returns),
-        ("entropy", entropy),
-    ):
+    for name, x in zip(inputs._fields[1:], inputs[1:], strict=True):
         if x.shape != n:
             raise ValueError(f"ppo_loss: {name} has shape {tuple(x.shape)}, expected {tuple(n)}")
     log_ratio = new_log_prob - old_log_prob
@@ -370,13 +368,15 @@ def ppo_update(
                     action=actions.index_select(0, idx),
                 )
                 policy_part, value_part, stats = ppo_loss_parts(
-                    new_log_prob,
-                    old_log_probs.index_select(0, idx),
-                    advantages.index_select(0, idx),
-                    new_values,
-                    old_values.index_select(0, idx),
-                    returns.index_select(0, idx),
-                    entropy,
+                    LossInputs(
+                        new_log_prob,
+                        old_log_probs.index_select(0, idx),
+                        advantages.index_select(0, idx),
+                        new_values,
+                        old_values.index_select(0, idx),
+                        returns.index_select(0, idx),
+                        entropy,
+                    ),
                     cfg,
                 )
                 loss = policy_part + value_part
