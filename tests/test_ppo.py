@@ -302,12 +302,24 @@ def snapshot(model):
     return [p.detach().clone() for p in model.parameters()]
 
 
-def test_nan_loss_raises_before_the_step():
+def seeded_model(cfg):
+    """The SMALL policy of seed 0 and its optimizer."""
     torch.manual_seed(0)
     model = make_policy(SMALL)
-    cfg = PPOConfig(epochs=1, minibatch_size=128)
-    optimizer = make_optimizer(model, cfg)
+    return model, make_optimizer(model, cfg)
+
+
+def assert_refused_without_a_step(model, optimizer, batch, cfg, match):
+    """ppo_update raises NonFiniteLossError saying `match`, and no weight has moved."""
     before = snapshot(model)
+    with pytest.raises(NonFiniteLossError, match=match):
+        ppo_update(model, optimizer, batch, cfg, torch.Generator())
+    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(model), strict=True))
+
+
+def test_nan_loss_raises_before_the_step():
+    cfg = PPOConfig(epochs=1, minibatch_size=128)
+    model, optimizer = seeded_model(cfg)
     forward = model.forward
 
     def nan_forward(*args):
@@ -315,35 +327,24 @@ def test_nan_loss_raises_before_the_step():
         return logits, value * float("nan")
 
     model.forward = nan_forward
-    with pytest.raises(NonFiniteLossError, match=r"epoch 1/1, minibatch 1/4"):
-        ppo_update(model, optimizer, synthetic_batch(), cfg, torch.Generator())
-    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(model), strict=True))
+    assert_refused_without_a_step(model, optimizer, synthetic_batch(), cfg, r"epoch 1/1, minibatch 1/4")
     assert not optimizer.state
 
 
 def test_nan_gradient_raises_before_the_step():
-    torch.manual_seed(0)
-    model = make_policy(SMALL)
     cfg = PPOConfig(epochs=1, minibatch_size=128)
-    optimizer = make_optimizer(model, cfg)
-    before = snapshot(model)
+    model, optimizer = seeded_model(cfg)
     model.value_head.weight.register_hook(lambda grad: grad * float("inf"))
-    with pytest.raises(NonFiniteLossError, match="gradient"):
-        ppo_update(model, optimizer, synthetic_batch(), cfg, torch.Generator())
-    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(model), strict=True))
+    assert_refused_without_a_step(model, optimizer, synthetic_batch(), cfg, "gradient")
 
 
 def test_non_finite_rollout_is_refused_before_any_step():
-    torch.manual_seed(0)
-    model = make_policy(SMALL)
     cfg = PPOConfig(epochs=1)
+    model, optimizer = seeded_model(cfg)
     batch = synthetic_batch()
     returns = batch.returns.clone()
     returns[400] = float("inf")
-    before = snapshot(model)
-    with pytest.raises(NonFiniteLossError, match="returns"):
-        ppo_update(model, make_optimizer(model, cfg), batch._replace(returns=returns), cfg, torch.Generator())
-    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(model), strict=True))
+    assert_refused_without_a_step(model, optimizer, batch._replace(returns=returns), cfg, "returns")
 
 
 def test_batch_shapes_are_checked():

@@ -127,19 +127,21 @@ def busiest(plans):
     return max(plans, key=lambda p: (len(p.flights), -p.index))
 
 
-@pytest.mark.slow
-@pytest.mark.bluesky
-def test_committed_scenarios_fly_in_bluesky(tmp_path):
-    plans = committed_plans(shortest_with_two_or_more)
+def fly_and_check(tmp_path, pick) -> None:
+    """Fly the committed plans ``pick`` chooses in BlueSky, check each, and print what was checked."""
+    plans = committed_plans(pick)
     results, init_s = fly(tmp_path, plans)
     report = [check_flown(plan, result) for plan, result in zip(plans, results, strict=True)]
     print(f"\nBlueSky init {init_s:.1f} s", *(json.dumps(r) for r in report), sep="\n")
+
+
+@pytest.mark.slow
+@pytest.mark.bluesky
+def test_committed_scenarios_fly_in_bluesky(tmp_path):
+    fly_and_check(tmp_path, shortest_with_two_or_more)
 
 
 @pytest.mark.slow
 @pytest.mark.bluesky
 def test_busiest_committed_scenarios_fly_in_bluesky(tmp_path):
-    plans = committed_plans(busiest)
-    results, init_s = fly(tmp_path, plans)
-    report = [check_flown(plan, result) for plan, result in zip(plans, results, strict=True)]
-    print(f"\nBlueSky init {init_s:.1f} s", *(json.dumps(r) for r in report), sep="\n")
+    fly_and_check(tmp_path, busiest)

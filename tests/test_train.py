@@ -33,6 +33,16 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _wait_for_two_updates(proc: subprocess.Popen, out: Path, timeout_s: float) -> None:
+    """Wait until `proc`, a run training into `out`, has written its second metrics row; fail if it ends first
+    (with its stderr) or takes longer than timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while not ((out / "metrics.csv").exists() and len(_rows(out / "metrics.csv")) >= 2):
+        assert time.monotonic() < deadline, f"the run wrote no second update in {timeout_s:g} s"
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        time.sleep(0.05)
+
+
 @pytest.mark.bluesky
 def test_two_update_smoke_run_writes_every_file(tmp_path):
     out = tmp_path / "run"
@@ -90,11 +100,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_writes_the_last_updates_p
                             env=dict(os.environ, MARL_SA_BLUESKY_DIR=str(tmp_path / "bluesky")),
                             start_new_session=True)
     try:
-        deadline = time.monotonic() + 240
-        while not ((out / "metrics.csv").exists() and len(_rows(out / "metrics.csv")) >= 2):
-            assert time.monotonic() < deadline, "the run wrote no second update in 240 s"
-            assert proc.poll() is None, proc.stderr.read()[-3000:]
-            time.sleep(0.05)
+        _wait_for_two_updates(proc, out, 240.0)
         (worker,) = [int(pid) for pid in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
                      if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text()]
         os.kill(worker, signal.SIGKILL)
@@ -122,11 +128,7 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
            "--updates", "100000", "--out", str(out), "--threads", "1", "--seed", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while not ((out / "metrics.csv").exists() and len(_rows(out / "metrics.csv")) >= 2):
-            assert time.monotonic() < deadline, "the run wrote no second update in 120 s"
-            assert proc.poll() is None, proc.stderr.read()[-3000:]
-            time.sleep(0.05)
+        _wait_for_two_updates(proc, out, 120.0)
         proc.send_signal(signal.SIGTERM)
         _, stderr = proc.communicate(timeout=60)
     finally:
