@@ -50,6 +50,13 @@ ARMS: dict[str, list[str]] = {
     "recipe-alpha025": ["--value-norm", "true", "--num-minibatches", "128", "--alpha-conflict", "0.25",
                         "--alpha-los", "0.25"],
     "recipe-L60": ["--value-norm", "true", "--num-minibatches", "128", "--lookahead-s", "60"],
+    # Late training: continuations of the recipe's paper-scale seeds (checkpoints/transformer-1-s<seed>, weights
+    # and value-normalisation statistics) under the recipe's reward and under a changed one, run with
+    # --updates 30. "{seed}" is the run's seed.
+    "late-recipe": ["--value-norm", "true", "--num-minibatches", "128",
+                    "--init-from", "checkpoints/transformer-1-s{seed}/policy"],
+    "late-alpha05": ["--value-norm", "true", "--num-minibatches", "128", "--alpha-conflict", "0.5",
+                     "--alpha-los", "0.5", "--init-from", "checkpoints/transformer-1-s{seed}/policy"],
 }
 
 
@@ -59,7 +66,7 @@ def command(arm: str, seed: int, args: argparse.Namespace) -> list[str]:
     if (run_dir / "checkpoint_last.safetensors").exists():
         return [*cmd, "--resume"]
     return [*cmd, "--seed", str(seed), "--updates", str(args.updates), "--envs", str(args.envs),
-            "--horizon", str(args.horizon), *ARMS[arm]]
+            "--horizon", str(args.horizon), *(flag.replace("{seed}", str(seed)) for flag in ARMS[arm])]
 
 
 def finished_updates(run_dir: Path) -> int:
