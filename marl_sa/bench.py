@@ -131,7 +131,7 @@ def _child(args) -> None:
 def _profile(env, steps: int) -> dict[str, float]:
     """Mean wall time per step (us) of each part of ``step_arrays``, by wrapping the parts in timers."""
     from marl_sa.adapter import sim
-    from marl_sa.core import episode, features, metrics
+    from marl_sa.core import engine, episode, features, metrics
     from marl_sa.envs import env as env_module
 
     totals: dict[str, float] = {}
@@ -150,8 +150,8 @@ def _profile(env, steps: int) -> dict[str, float]:
         (sim.Simulation, "snapshot", "snapshot"),
         (episode.EpisodeTracker, "update", "controller.update (all)"),
         (metrics, "pairwise", "  pairwise geometry"),
-        (episode, "reward_of", "  reward"),
-        (metrics.EpisodeMetrics, "add_second", "  metrics"),
+        (engine, "reward_of", "  reward"),
+        (metrics.EpisodeSums, "add_second", "  metrics"),
         (features, "observe_pairs", "  features"),
         (episode.EpisodeTracker, "cas_targets", "cas_targets"),
         (env_module.sim, "set_cas_targets", "set_cas_targets"),

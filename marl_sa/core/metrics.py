@@ -1,8 +1,9 @@
 """The paper's evaluation metrics: NMACs, time in loss of separation, speed adherence, by density.
 
-Both the RL environment and the BlueSky plugin feed `EpisodeMetrics` one snapshot per simulated second,
-and `reward` takes its LoS and NMAC masks from `separation_masks` here, so each event has one definition.
-Aircraft are identified by callsign: BlueSky's indices shift whenever an aircraft is deleted.
+The episode engine (`marl_sa.core.engine`) feeds `EpisodeSums` one second of every sky at a time, for the
+RL environment, the BlueSky plugin and the fast backend alike, and `reward` takes its LoS and NMAC masks from
+`separation_masks` here, so each event and each sum has one definition. `EpisodeMetrics` is the same sums
+for one sky of callsigns.
 """
 
 from __future__ import annotations
@@ -325,8 +326,9 @@ def _partners(mask: np.ndarray, cols_of: np.ndarray | None) -> tuple[np.ndarray,
     return rows[first], cols[first]
 
 
-def _callsign_pairs(callsigns: Sequence[str], mask: np.ndarray,
-                    pairs: PairGeometry | None = None) -> list[tuple[str, str]]:
+def callsign_pairs(callsigns: Sequence[str], mask: np.ndarray,
+                   pairs: PairGeometry | None = None) -> list[tuple[str, str]]:
+    """The pairs set in ``mask`` (of ``pairs``' geometry, or square) as a sorted list of sorted callsign pairs."""
     rows, cols = _partners(mask, None if pairs is None else pairs.cols)
     if rows.size == 0:
         return []
@@ -345,11 +347,131 @@ def adherent_strict(speed_deviation_mps, tol_mps: float = ADHERENCE_TOL_MPS) -> 
     return np.less(np.abs(speed_deviation_mps), tol_mps - ADHERENCE_MARGIN_MPS)
 
 
-class EpisodeMetrics:
-    """Accumulates the paper's metrics over one episode (or one replayed scenario), keyed by callsign.
+class EpisodeSums:
+    """The paper's metrics of ``n_groups`` episodes side by side (independent skies), summed second by second:
+    the one definition of the sums and of an episode's table row (`as_row`).
 
-    Call `update` once per snapshot (the environment and the plugin: once per simulated second),
-    `record_removal` when an aircraft is deleted, and `as_row` for the table row.
+    Aircraft are integer ids, unique within a group's episode (`marl_sa.core.engine`'s slots). Per second,
+    `add_second` takes the group of each aircraft (rows group-major) and the `separation_masks` of their
+    geometry; `add_aircraft` counts aircraft seen for the first time, `record_removal` a removal.
+    """
+
+    def __init__(self, n_groups: int = 1,
+                 zones: tuple[float, float, float, float] = (R_PZ_M, R_NMAC_M, H_PZ_M, H_NMAC_M),
+                 adherence_tol_mps: float = ADHERENCE_TOL_MPS) -> None:
+        self.n_groups = n_groups
+        self.zones = zones  # the events' (r_pz_m, r_nmac_m, h_pz_m, h_nmac_m): radii and half-heights, in m
+        self.adherence_tol_mps = adherence_tol_mps
+        r_pz_m, r_nmac_m, h_pz_m, h_nmac_m = zones
+        self._nmac_within_los = r_nmac_m <= r_pz_m and h_nmac_m <= h_pz_m
+        # Per group: sums of dt_s (sim time), of dt_s times the pairs in LoS, and of aircraft-seconds: all,
+        # adherent, strictly adherent, hovering; the most aircraft in one second; the aircraft seen.
+        (self.sim_s, self.los_s, self.aircraft_s, self.adherent_s, self.strict_s,
+         self.hover_s) = (np.zeros(n_groups) for _ in range(6))
+        self.density = np.zeros(n_groups, dtype=np.int64)
+        self.aircraft = np.zeros(n_groups, dtype=np.int64)
+        self._nmac_pairs: list[set[tuple[int, int]]] = [set() for _ in range(n_groups)]
+        self._removed: list[dict[str, set[int]]] = [self._no_removals() for _ in range(n_groups)]
+
+    @staticmethod
+    def _no_removals() -> dict[str, set[int]]:
+        return {cause: set() for cause in STANDARD_REMOVAL_CAUSES}
+
+    def reset(self, groups=slice(None)) -> None:
+        """The sums of ``groups`` (a slice, indices or one index) back to a new episode's."""
+        for a in (self.sim_s, self.los_s, self.aircraft_s, self.adherent_s, self.strict_s, self.hover_s,
+                  self.density, self.aircraft):
+            a[groups] = 0
+        for g in np.arange(self.n_groups)[groups].reshape(-1).tolist():
+            self._nmac_pairs[g] = set()
+            self._removed[g] = self._no_removals()
+
+    def add_time(self, groups, dt_s: float) -> None:
+        """Seconds of ``groups`` without aircraft."""
+        self.sim_s[groups] += dt_s
+
+    def add_aircraft(self, group: np.ndarray) -> None:
+        """Aircraft seen for the first time in their episode, by group (M,)."""
+        self.aircraft += np.bincount(group, minlength=self.n_groups)
+
+    def add_second(self, stepped, group: np.ndarray, ids: np.ndarray, los: np.ndarray, nmac: np.ndarray,
+                   cols: np.ndarray | None, speed_deviation_mps: np.ndarray, cas_mps: np.ndarray,
+                   dt_s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Add a second lasting dt_s of the groups ``stepped`` (a slice or indices, those without aircraft
+        included), whose aircraft are the rows: ``group`` (N,) non-decreasing, ``ids`` (N,), the LoS and NMAC
+        masks of their geometry (square (N, N), ``cols`` None, or a grouped one's (N, C) with its ``cols``),
+        |cas - desired| and CAS (N,) m/s.
+
+        Returns, per row, the number of aircraft it is in LoS with and whether it is in NMAC with some."""
+        g_all = self.n_groups
+        self.sim_s[stepped] += dt_s
+        n = np.bincount(group, minlength=g_all)[stepped]
+        self.aircraft_s[stepped] += dt_s * n
+        self.density[stepped] = np.maximum(self.density[stepped], n)
+        tol_mps = self.adherence_tol_mps
+        self.adherent_s[stepped] += dt_s * np.bincount(group, adherent(speed_deviation_mps, tol_mps),
+                                                       minlength=g_all)[stepped]
+        self.strict_s[stepped] += dt_s * np.bincount(group, adherent_strict(speed_deviation_mps, tol_mps),
+                                                     minlength=g_all)[stepped]
+        self.hover_s[stepped] += dt_s * np.bincount(group, np.less(cas_mps, HOVER_CAS_MPS), minlength=g_all)[stepped]
+        partners: np.ndarray = los.sum(axis=1)
+        any_los = bool(partners.any())
+        if any_los:
+            self.los_s[stepped] += dt_s * (0.5 * np.bincount(group, partners, minlength=g_all))[stepped]
+        # NMAC lies within LoS when its limits do (the defaults): no LoS, then no NMAC to look for.
+        in_nmac: np.ndarray
+        if any_los or not self._nmac_within_los:
+            # numpy's stubs type ndarray.any(axis=...) as a scalar or an array; with an axis it is an array.
+            in_nmac = nmac.any(axis=1)  # type: ignore[assignment]
+            if in_nmac.any():
+                for i, j in zip(*_partners(nmac, cols), strict=True):
+                    a, b = int(ids[i]), int(ids[j])
+                    self._nmac_pairs[int(group[i])].add((a, b) if a < b else (b, a))
+        else:
+            in_nmac = np.zeros(group.size, dtype=bool)
+        return partners, in_nmac
+
+    def record_removal(self, group: int, aircraft: int, cause: str) -> None:
+        """Aircraft ``aircraft`` of ``group`` left the traffic for ``cause`` (once per aircraft and cause)."""
+        self._removed[group].setdefault(cause, set()).add(aircraft)
+
+    def as_row(self, group: int = 0) -> dict[str, float | int]:
+        """Group ``group``'s metrics so far as one table row.
+
+        nmacs: distinct pairs ever in NMAC; los_time_s: sum of dt_s times the pairs in LoS; speed_adherence:
+        share of aircraft-seconds within ADHERENCE_TOL_MPS of the desired CAS, the boundary included (`adherent`;
+        NaN without aircraft-seconds); speed_adherence_strict: the same share strictly inside, the boundary
+        excluded (`adherent_strict`); density: most aircraft in one second; aircraft: distinct aircraft;
+        sim_time_s: sum of dt_s; hover_share: share of aircraft-seconds below HOVER_CAS_MPS (NaN without
+        aircraft-seconds); removed_<cause>: aircraft removed for each cause, the standard causes always.
+        """
+        g = group
+        aircraft_s = float(self.aircraft_s[g])
+
+        def share(sums: np.ndarray) -> float:
+            return float(sums[g]) / aircraft_s if aircraft_s > 0 else float("nan")
+
+        row: dict[str, float | int] = {
+            "nmacs": len(self._nmac_pairs[g]),
+            "los_time_s": float(self.los_s[g]),
+            "speed_adherence": share(self.adherent_s),
+            "speed_adherence_strict": share(self.strict_s),
+            "density": int(self.density[g]),
+            "aircraft": int(self.aircraft[g]),
+            "sim_time_s": float(self.sim_s[g]),
+            "hover_share": share(self.hover_s),
+        }
+        removed = self._removed[g]
+        for cause in (*STANDARD_REMOVAL_CAUSES, *sorted(set(removed) - set(STANDARD_REMOVAL_CAUSES))):
+            row[f"removed_{cause}"] = len(removed[cause])
+        return row
+
+
+class EpisodeMetrics:
+    """`EpisodeSums` of one sky whose aircraft are callsigns (a replayed scenario, a test).
+
+    Call `update` once per snapshot, `record_removal` when an aircraft is deleted, and `as_row` for the table
+    row. The episode engine (`marl_sa.core.engine`) keeps its own `EpisodeSums`, by slot.
     """
 
     def __init__(
@@ -366,16 +488,9 @@ class EpisodeMetrics:
         self.h_nmac_m = h_nmac_m
         self.adherence_tol_mps = adherence_tol_mps
         self._nmac_within_los = r_nmac_m <= r_pz_m and h_nmac_m <= h_pz_m
-        self._nmac_pairs: set[tuple[str, str]] = set()
-        self._callsigns: set[str] = set()
-        self._removed: dict[str, set[str]] = {cause: set() for cause in STANDARD_REMOVAL_CAUSES}
-        self._los_time_s = 0.0
-        self._sim_time_s = 0.0
-        self._aircraft_s = 0.0
-        self._adherent_aircraft_s = 0.0
-        self._strict_aircraft_s = 0.0
-        self._hover_aircraft_s = 0.0
-        self._density = 0
+        self._sums = EpisodeSums(1, (r_pz_m, r_nmac_m, h_pz_m, h_nmac_m), adherence_tol_mps)
+        self._ids: dict[str, int] = {}  # callsign -> aircraft id of the sums
+        self._seen: set[str] = set()
 
     def update(
         self,
@@ -411,33 +526,23 @@ class EpisodeMetrics:
                                      pairs=pairs)
         return self._add(callsigns, los, nmac, np.abs(cas - desired), cas, dt_s, pairs)
 
-    def add_second(self, callsigns: Sequence[str], pairs: PairGeometry, alt_m, speed_deviation_mps: np.ndarray,
-                   cas_mps: np.ndarray, dt_s: float = 1.0) -> StepEvents:
-        """`update` for a caller that already holds the snapshot's geometry and |cas - desired| (N,) in m/s
-        (the episode tracker, which shares them with the reward): the same sums, without re-checking the
-        inputs. ``pairs`` is `pairwise` of the snapshot, alt_m as given to it (or None)."""
-        los, nmac = pairs.separation_masks(self.r_pz_m, self.r_nmac_m, self.h_pz_m, self.h_nmac_m, alt_m)
-        return self._add(callsigns, los, nmac, speed_deviation_mps, cas_mps, dt_s, pairs)
-
     def _add(self, callsigns: Sequence[str], los: np.ndarray, nmac: np.ndarray, speed_deviation_mps: np.ndarray,
              cas_mps: np.ndarray, dt_s: float, pairs: PairGeometry | None = None) -> StepEvents:
         n = len(callsigns)
-        los_pairs = _callsign_pairs(callsigns, los, pairs)
-        # NMAC lies within LoS when its limits do (the defaults): no LoS, then no NMAC to look for.
-        nmac_pairs = _callsign_pairs(callsigns, nmac, pairs) if los_pairs or not self._nmac_within_los else []
-        if nmac_pairs:
-            self._nmac_pairs.update(nmac_pairs)
-        self._callsigns.update(callsigns)
-        self._los_time_s += dt_s * len(los_pairs)
-        self._sim_time_s += dt_s
-        self._aircraft_s += dt_s * n
-        tol_mps = self.adherence_tol_mps
-        self._adherent_aircraft_s += dt_s * np.count_nonzero(adherent(speed_deviation_mps, tol_mps))
-        self._strict_aircraft_s += dt_s * np.count_nonzero(adherent_strict(speed_deviation_mps, tol_mps))
-        self._hover_aircraft_s += dt_s * np.count_nonzero(np.less(cas_mps, HOVER_CAS_MPS))
-        if n > self._density:
-            self._density = n
+        ids = np.fromiter((self._id(cs) for cs in callsigns), dtype=np.int64, count=n)
+        group = np.zeros(n, dtype=np.int64)
+        new = [k for k, cs in enumerate(callsigns) if cs not in self._seen]
+        if new:
+            self._seen.update(callsigns)
+            self._sums.add_aircraft(group[new])
+        cols = None if pairs is None else pairs.cols
+        self._sums.add_second(slice(None), group, ids, los, nmac, cols, speed_deviation_mps, cas_mps, dt_s)
+        los_pairs = callsign_pairs(callsigns, los, pairs)
+        nmac_pairs = callsign_pairs(callsigns, nmac, pairs) if los_pairs or not self._nmac_within_los else []
         return StepEvents(los_pairs, nmac_pairs)
+
+    def _id(self, callsign: str) -> int:
+        return self._ids.setdefault(callsign, len(self._ids))
 
     def record_removal(self, callsign: str, cause: str) -> None:
         """Note that `callsign` left the traffic for `cause` (e.g. "destination", "eta", "nmac").
@@ -445,33 +550,9 @@ class EpisodeMetrics:
         Counted once per callsign and cause, so reporting both aircraft of an NMAC pair, or one aircraft
         twice, gives the number of aircraft removed.
         """
-        self._removed.setdefault(cause, set()).add(callsign)
+        self._sums.record_removal(0, self._id(callsign), cause)
 
     def as_row(self) -> dict[str, float | int]:
-        """The metrics so far as one table row.
-
-        nmacs: distinct callsign pairs ever in NMAC; los_time_s: sum of dt_s times the pairs in LoS;
-        speed_adherence: share of aircraft-seconds within ADHERENCE_TOL_MPS of the desired CAS, the boundary
-        included (`adherent`; NaN without aircraft-seconds); speed_adherence_strict: the same share strictly
-        inside, the boundary excluded (`adherent_strict`); density: most aircraft in one update; aircraft:
-        distinct callsigns; sim_time_s: sum of dt_s; hover_share: share of aircraft-seconds below HOVER_CAS_MPS
-        (NaN without aircraft-seconds); removed_<cause>: aircraft removed for each cause.
-        """
-        adherence = self._adherent_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
-        strict = self._strict_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
-        hover = self._hover_aircraft_s / self._aircraft_s if self._aircraft_s > 0 else float("nan")
-        row: dict[str, float | int] = {
-            "nmacs": len(self._nmac_pairs),
-            "los_time_s": self._los_time_s,
-            "speed_adherence": adherence,
-            "speed_adherence_strict": strict,
-            "density": self._density,
-            "aircraft": len(self._callsigns),
-            "sim_time_s": self._sim_time_s,
-            "hover_share": hover,
-        }
-        for cause in STANDARD_REMOVAL_CAUSES:
-            row[f"removed_{cause}"] = len(self._removed[cause])
-        for cause in sorted(set(self._removed) - set(STANDARD_REMOVAL_CAUSES)):
-            row[f"removed_{cause}"] = len(self._removed[cause])
-        return row
+        """The metrics so far as one table row (`EpisodeSums.as_row`: nmacs are distinct callsign pairs, aircraft
+        distinct callsigns)."""
+        return self._sums.as_row(0)
