@@ -9,9 +9,10 @@ constructed case (c) turns (a 175 deg reversal, a waypoint passed in the first s
 EC35 flown through large speed-target changes. The bounds asserted, and why they are enough, are at
 ``POS_TOL_M`` and below; what was measured is printed (``pytest -s``).
 
-Against the shared controller (fast): ``FastVectorEnv(reference=True)`` runs `EpisodeTracker.update` per
-environment and second, as env.py does; the batched default must give the same bits for every output, on the
-training sector and on a plan queue of every case side by side.
+Against the shared controller (fast): `ReferenceEnv` (below) runs `EpisodeTracker.update` per environment and
+second, as env.py does (and the plugin's host, under plugin_replay); the batched FastVectorEnv, every environment
+a group of one call to the episode engine, must give the same bits for every output, on the training sector and
+on a plan queue of every case side by side.
 
 Alone (fast): interface, shapes and masks, seeding, plans drawn as the BlueSky env draws them, episodes that
 end and restart, each removal rule, the plan queue, refusals, and the EC35 speed response and fly-by turns
@@ -22,16 +23,18 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from marl_sa.core import airspace, metrics
-from marl_sa.core.episode import DECREASE, HOLD, INCREASE, EpisodeRules
+from marl_sa.core.episode import DECREASE, HOLD, INCREASE, EpisodeRules, EpisodeTracker
+from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.core.units import FT_TO_M, KT_TO_MPS, NM_TO_M
 from marl_sa.envs import fastsim
-from marl_sa.envs.fastsim import FastVectorEnv
+from marl_sa.envs.fastsim import DT_S, FastVectorEnv, plugin_view, route_remaining_m
 from marl_sa.envs.types import Batch, EnvConfig, WorkerError
 from tests.bluesky_scripts.recorder import CAUSES, Recorder, plan_to_json
 from tests.conftest import run_script
@@ -408,6 +411,106 @@ def test_ec35_speed_response_matches_bluesky(run_bluesky):
 
 
 # --- against the shared controller (fast) ----------------------------------------------------------------
+class ReferenceEnv(FastVectorEnv):
+    """FastVectorEnv's flight with env.py's episode: per environment one `EpisodeTracker`, keyed by callsign,
+    updated once per simulated second from `snapshot(k)` as SeparationEnv._advance updates its own (spawns held
+    clear of the last snapshot's aircraft less what it removed; under plugin_replay, as the plugin's host does:
+    desired CAS registered at creation, its local view about the first tick's aircraft). Several times slower
+    than the batched second: the yardstick it is held to."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.trackers = [EpisodeTracker(self.config.rules) for _ in range(self.n_envs)]
+        self.slot_by_cs: list[dict[str, int]] = [{} for _ in range(self.n_envs)]
+        self.ticks: list = [None] * self.n_envs  # each environment's last Tick
+        self.last: list = [(None, {})] * self.n_envs  # its last second's snapshot, and what that tick removed
+
+    def _new_episode(self, k, plan=None):
+        super()._new_episode(k, plan)
+        self.trackers[k].reset()
+        self.slot_by_cs[k] = {}
+        self.ticks[k], self.last[k] = None, (None, {})
+
+    def _episode_row(self, k):
+        return self.trackers[k].summary()
+
+    def _route_remaining_m(self, k, callsign):
+        """sim.route_remaining_m for aircraft ``callsign`` of environment k: through its waypoints left."""
+        s = [self.slot_by_cs[k][callsign]]
+        return float(route_remaining_m(self._lat[k, s], self._lon[k, s], self._route[0][k, s], self._route[1][k, s],
+                                       self._iact[k, s], self._nwp[k, s])[0])
+
+    def _advance(self, envs, with_reward):
+        for k in envs.tolist():
+            self._advance_one(k, with_reward)
+
+    def _advance_one(self, k, with_reward):
+        """SeparationEnv._advance for environment k: one second, then on through empty sky."""
+        sub = np.array([k])
+        tracker = self.trackers[k]
+        while True:
+            due = self._due(k)
+            if due.any():
+                snap, removed = self.last[k]  # env.py's _sky_positions_m
+                if snap is None or snap.n == 0 or self.plugin_replay:
+                    occupied = np.zeros((0, 2))
+                else:
+                    occupied = snap.pos_m[[cs not in removed for cs in snap.callsigns]]
+                created = int(self._n_created[k])
+                self._spawn(k, np.flatnonzero(due), occupied)
+                for s in range(created, int(self._n_created[k])):
+                    cs = self._cs[k * self.n_slots + s]
+                    self.slot_by_cs[k][cs] = s
+                    if self.plugin_replay:  # the plugin's create hook: desired CAS = the CAS of CRE
+                        tracker.register(cs, float(self._selspd[k, s]))
+            self._fly(sub)
+            self._time[sub] += DT_S
+            snap = self.snapshot(k)
+            if self.plugin_replay and snap.n:  # advisor.Host._tick: its centre, then its local view
+                if np.isnan(self._view_centre[k, 0]):
+                    self._view_centre[k] = float(snap.lat_deg.mean()), float(snap.lon_deg.mean())
+                pos, vel, hdg = plugin_view(snap.lat_deg, snap.lon_deg, snap.vel_mps, snap.heading_deg,
+                                            *self._view_centre[k])
+                snap = replace(snap, pos_m=pos, vel_mps=vel, heading_deg=hdg, centre_lat_deg=self._view_centre[k, 0],
+                               centre_lon_deg=self._view_centre[k, 1])
+            tick = tracker.update(snap, with_reward=True, route_remaining_m=lambda cs: self._route_remaining_m(k, cs))
+            for cs, cause in tick.removed.items():
+                s = self.slot_by_cs[k][cs]
+                self._active[k, s] = False
+                self._removed[k, s] = True
+                self.removals.append((k, cs, cause, tick.time_s))
+            if with_reward:
+                for cs, value in tick.rewards.items():
+                    self._reward[k, self.slot_by_cs[k][cs]] = value
+                with_reward = False
+            self.last[k] = (snap, tick.removed)
+            pending = self._next_due_s[k] < np.inf
+            if tick.callsigns or not pending or tick.time_s >= self._limit[k]:
+                break
+        self.ticks[k] = tick
+
+    def _observe(self, envs):
+        """The rows of the environments' last Ticks, stacked as VectorEnv's _assemble does."""
+        if envs.size == self.n_envs:
+            flat = np.flatnonzero(self._active.ravel())
+        else:
+            flat = (envs[:, None] * self.n_slots + np.arange(self.n_slots))[self._active[envs]]
+        ticks = [self.ticks[k] for k in envs.tolist() if self.ticks[k] is not None]
+        k_max = max((t.intruders.shape[1] for t in ticks), default=0)
+        ownship = np.zeros((flat.size, OWNSHIP_DIM), np.float32)
+        intruders = np.zeros((flat.size, k_max, INTRUDER_DIM), np.float32)
+        mask = np.zeros((flat.size, k_max), bool)
+        row = 0
+        for t in ticks:
+            n, kk = t.intruders.shape[:2]
+            assert list(t.callsigns) == [self._cs[f] for f in flat[row:row + n]], "a tick's rows are its slots"
+            ownship[row:row + n] = t.ownship
+            intruders[row:row + n, :kk] = t.intruders
+            mask[row:row + n, :kk] = t.mask
+            row += n
+        return flat, ownship, intruders, mask
+
+
 def same_batch(a: Batch, b: Batch) -> bool:
     return (a.callsigns == b.callsigns and np.array_equal(a.ownship, b.ownship)
             and np.array_equal(a.intruders, b.intruders) and np.array_equal(a.mask, b.mask)
@@ -438,7 +541,7 @@ def run_random(env: FastVectorEnv, n_steps: int, p_decrease: float = 1 / 3, plan
 ])
 def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease):
     fast = run_random(FastVectorEnv(3, 7, config), n_steps, p_decrease)
-    ref = run_random(FastVectorEnv(3, 7, config, reference=True), n_steps, p_decrease)
+    ref = run_random(ReferenceEnv(3, 7, config), n_steps, p_decrease)
     assert same_batch(fast[0][0], ref[0][0])
     causes, n_final, n_episodes, on_boundary = set(), 0, 0, False
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
@@ -464,7 +567,7 @@ def test_batched_tick_is_the_shared_controller_on_constructed_events():
     table = crossing_table()
 
     def run(reference):
-        env = FastVectorEnv(1, 0, config, reference=reference)
+        env = (ReferenceEnv if reference else FastVectorEnv)(1, 0, config)
         batch = env.reset(plans=[crossing_plan()])
         out = []
         while not out or not out[-1][0].episodes:
@@ -523,8 +626,7 @@ def test_batched_routes_are_the_shared_controller(plugin_replay):
     config = EnvConfig(case="a", rules=EpisodeRules(remove_stopped_in_los=True, eta_buffer_s=0.0))
     env = FastVectorEnv(3, 7, config, plans=mixed_queue(), plugin_replay=plugin_replay)
     fast = run_queue(env, 1200)
-    ref = run_queue(FastVectorEnv(3, 7, config, plans=mixed_queue(), reference=True, plugin_replay=plugin_replay),
-                    1200)
+    ref = run_queue(ReferenceEnv(3, 7, config, plans=mixed_queue(), plugin_replay=plugin_replay), 1200)
     assert same_batch(fast[0][0], ref[0][0])
     causes, cases = set(), set()
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):

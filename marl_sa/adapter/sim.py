@@ -31,6 +31,7 @@ import numpy as np
 
 from marl_sa import resources
 from marl_sa.core import geo
+from marl_sa.core.engine import outside_mach_band
 from marl_sa.core.snapshot import Snapshot
 from marl_sa.core.units import FT_TO_M, NM_TO_M
 
@@ -288,27 +289,14 @@ def set_cas_targets(callsigns: Sequence[str], cas_mps: np.ndarray) -> None:
         idx = np.fromiter((row[cs] for cs in callsigns if cs in row), dtype=np.int64)
         if missing:
             values = values[[cs in row for cs in callsigns]]
-    values = _outside_mach_band(values, bs)
+    # BlueSky would read a target in its Mach band as a Mach number (the band's top is its casmach_thr).
+    values = outside_mach_band(values, float(bs.tools.aero.casmach_thr))
     if len(values):
         traf.selspd[idx] = values
         # As SPD does: a manual speed overrides the route's speed constraints.
         traf.swvnavspd[idx] = False
     if missing:
         raise KeyError(f"unknown aircraft {missing}: they may have left the simulation")
-
-
-def _outside_mach_band(cas_mps: np.ndarray, bs) -> np.ndarray:
-    """Move CAS targets out of the band BlueSky reads as a Mach number.
-
-    BlueSky's autopilot takes a selected speed in (0.1, casmach_thr) (2 m/s by default) as Mach, so a
-    hovering rotorcraft advised to 0.5 m/s would be sent to Mach 0.5. Targets in that band go to the
-    nearer of hover (0) and the threshold: at most 1 m/s (2 kt) off, against 5 kt advisory steps.
-    """
-    low, high = 0.1, float(bs.tools.aero.casmach_thr)
-    band = (cas_mps > low) & (cas_mps < high)
-    if band.any():
-        cas_mps[band] = np.where(cas_mps[band] < 0.5 * high, 0.0, high)
-    return cas_mps
 
 
 def current_callsigns() -> tuple[str, ...]:

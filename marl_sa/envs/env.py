@@ -11,13 +11,14 @@ an episode spawns some of them. Aircraft that leave get a zero observation in th
 never bootstrapped from); at the time limit the aircraft still flying are truncated with their real last
 observation, for bootstrapping, and a flight that would spawn in that last second never appears.
 
-A flight is spawned at its planned time unless an aircraft is within ``SPAWN_CLEARANCE_M`` of its spawn
+A flight is spawned at its planned time unless an aircraft is within ``engine.SPAWN_CLEARANCE_M`` of its spawn
 point (one that hovers there: the plans keep nominal traffic 1 NM apart, see ``marl_sa.core.airspace``); it then
-waits, second by second, until the point is clear.
+waits, second by second, until the point is clear (`engine.clear_to_spawn`).
 
-State extraction, removals and rewards are the MARLSA plugin's own (:class:`marl_sa.core.episode.EpisodeTracker`),
-the simulation is driven through :mod:`marl_sa.adapter.sim`: the environment adds the episode generator and the
-PettingZoo bookkeeping, nothing else.
+State extraction, removals, rewards, the spawn clearance and the time limit are the episode engine's
+(:mod:`marl_sa.core.engine`, through the MARLSA plugin's own :class:`marl_sa.core.episode.EpisodeTracker`, the
+fast backend's too), the simulation is driven through :mod:`marl_sa.adapter.sim`: the environment adds the
+episode generator and the PettingZoo bookkeeping, nothing else.
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ from pettingzoo import ParallelEnv
 
 from marl_sa.adapter import sim
 from marl_sa.core import airspace
+from marl_sa.core.engine import SPAWN_EPS_S, clear_to_spawn, episode_limit_s
 from marl_sa.core.episode import EpisodeTracker, Tick
 from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 from marl_sa.core.snapshot import Snapshot
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M
-from marl_sa.envs.types import SPAWN_CLEARANCE_M, EnvConfig, check_plan
+from marl_sa.envs.types import EnvConfig, check_plan
 
 N_ACTIONS = 3
 def max_aircraft(case: str) -> int:
@@ -117,8 +119,7 @@ class SeparationEnv(ParallelEnv):
             plan = airspace.generate(self.config.case, np.random.default_rng(episode_seed), seed=episode_seed)
         self.plan = plan
         self._pending = list(plan.flights)  # in spawn order
-        self._limit_s = (self.config.max_episode_s if self.config.max_episode_s is not None
-                         else airspace.expected_duration_s(plan) + self.config.rules.eta_buffer_s + 3600.0)
+        self._limit_s = episode_limit_s(plan, self.config.max_episode_s, self.config.rules.eta_buffer_s)
         self._sim.reset(episode_seed, self.config.settings, plan.centre_lat_deg, plan.centre_lon_deg)
         self.tracker.reset()
         self._snap, self._snap_removed = None, {}
@@ -243,22 +244,18 @@ class SeparationEnv(ParallelEnv):
     def _spawn_due(self) -> None:
         pending = self._pending
         now = self._sim.time_s()
-        if not pending or pending[0].spawn_time_s > now + 1e-9:
+        if not pending or pending[0].spawn_time_s > now + SPAWN_EPS_S:
             return
-        occupied = self._sky_positions_m()
-        waiting = []
         i = 0
-        while i < len(pending) and pending[i].spawn_time_s <= now + 1e-9:
-            f = pending[i]
-            spawn_m = f.waypoints_m[0]
-            d_m = np.hypot(occupied[:, 0] - spawn_m[0], occupied[:, 1] - spawn_m[1])
-            if d_m.size and d_m.min() < SPAWN_CLEARANCE_M:
-                waiting.append(f)  # still in spawn order: it only ever waits behind earlier flights
-            else:
-                sim.stack(*airspace.flight_commands(self.plan, f))
-                occupied = np.vstack([occupied, spawn_m[None, :]])
+        while i < len(pending) and pending[i].spawn_time_s <= now + SPAWN_EPS_S:
             i += 1
-        self._pending = waiting + pending[i:]
+        due = pending[:i]
+        go = clear_to_spawn(np.array([f.waypoints_m[0] for f in due]), self._sky_positions_m())
+        for f, spawn in zip(due, go.tolist(), strict=True):
+            if spawn:
+                sim.stack(*airspace.flight_commands(self.plan, f))
+        # the ones that wait, still in spawn order: a flight only ever waits behind earlier ones
+        self._pending = [f for f, spawn in zip(due, go.tolist(), strict=True) if not spawn] + pending[i:]
 
     def _sky_positions_m(self) -> np.ndarray:
         """(M, 2) east/north of the aircraft in the sky now (the last snapshot less what it removed)."""

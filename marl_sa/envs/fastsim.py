@@ -25,7 +25,7 @@ BlueSky at DT 1 (tests/test_fastsim.py flies both side by side: positions within
 switches, removals and metrics, second by second):
 
 * Spawn. `SeparationEnv` stacks CRE/ADDWPT/LNAV/VNAV once sim time >= the spawn time, unless an aircraft in
-  the sky is within `types.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by
+  the sky is within `engine.SPAWN_CLEARANCE_M` (1 NM) of the spawn point (then the flight waits, second by
   second, and a later flight may go first: BlueSky's rows, and so the batch's, are in creation order).
   BlueSky runs the commands at the start of the next 1 s step, which also moves the aircraft: a flight due at
   t is first seen at ceil(t) + 1. The stack reads the commands' text: lat/lon with 8 decimals, CAS in kt with
@@ -61,39 +61,45 @@ switches, removals and metrics, second by second):
   of 0 hovers at exactly 0; with vmax applied to TAS the top CAS is 70.40 m/s (136.85 kt).
 * BlueSky reads a selected speed in (0.1, 2.0) as a Mach number (`vcasormach2tas`): a CAS target of 0.1 to
   2 m/s would send the aircraft to vmax. `fly_second` models that reading; `sim.set_cas_targets` keeps the
-  env's targets out of the band (the nearer of 0 and 2 m/s), and so does this module (`outside_mach_band`).
+  env's targets out of the band (the nearer of 0 and 2 m/s), and so does this module, with the same guard
+  (`engine.outside_mach_band`).
 
-The per-second logic is the episode tracker's (`EpisodeTracker.update`): desired CAS = the CAS of the first tick,
-deadline = first-seen time + route length left (`sim.route_remaining_m`: to the active waypoint and along
-every leg after it) / (desired CAS x TAS/CAS) + 20 min, removals by NMAC, arrival, deadline and (case c's
-early termination, when the config switches it on) stopped in LoS, and the reward, features and LoS/NMAC
-events from the shared kernels the episode tracker uses (the geometry once, then `PairGeometry.separation_masks`,
-`reward.reward_of`, `features.observe_pairs`), each called once per second for all environments: the
-geometry is `metrics.pairwise_groups`, which pairs each aircraft with its own environment's aircraft only
-(E n^2 pair entries, not the (E n)^2 of one sky of them all), bit for bit as a call per environment would.
-The episode metrics are `metrics.EpisodeMetrics`'s sums kept as arrays. ``reference=True`` runs the shared
-`EpisodeTracker` itself, one per environment and one call per second (several times slower): the tests hold the
-batched path to it.
+The episode is the episode engine's (`marl_sa.core.engine`), which the BlueSky env and the plugin run with one
+group through `EpisodeTracker`: here one group per environment, every environment's second in one call. It
+keeps desired CAS = the CAS of the first tick, deadline = first-seen time + route length left
+(`route_remaining_m`, as `sim.route_remaining_m`: to the active waypoint and along every leg after it) /
+(desired CAS x TAS/CAS) + 20 min, removes by NMAC, arrival, deadline and (case c's early termination, when
+the config switches it on) stopped in LoS, sums the episode metrics, and gives the reward; the spawn clearance
+and the episode limit are its rules too. The geometry is `metrics.pairwise_groups`, which pairs each aircraft
+with its own environment's aircraft only (E n^2 pair entries, not the (E n)^2 of one sky of them all), bit for
+bit as a call per environment would; the features are `features.observe_pairs` of it. tests/test_fastsim.py
+holds every output to an `EpisodeTracker` per environment, stepped second by second as env.py steps it.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import replace
-from types import SimpleNamespace
 from typing import NamedTuple
 
 import numpy as np
 
 from marl_sa.core import airspace, features, geo, metrics
-from marl_sa.core.episode import HOLD, EpisodeTracker
-from marl_sa.core.metrics import HOVER_CAS_MPS
+from marl_sa.core.engine import (
+    HOLD,
+    MACH_BAND,
+    REMOVAL_CAUSES,
+    SPAWN_EPS_S,
+    EpisodeEngine,
+    Sky,
+    clear_to_spawn,
+    episode_limit_s,
+    outside_mach_band,
+)
 from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
-from marl_sa.core.reward import reward_of
 from marl_sa.core.snapshot import Snapshot
 from marl_sa.core.units import EARTH_RADIUS_M, FT_TO_M, KT_TO_MPS
-from marl_sa.envs.types import SPAWN_CLEARANCE_M, Batch, EnvConfig, VecStep, WorkerError, check_plan
+from marl_sa.envs.types import Batch, EnvConfig, VecStep, WorkerError, check_plan
 
 SUPPORTED_CASES = ("training", "a", "b", "c")
 ACTYPE = "EC35"
@@ -107,7 +113,6 @@ _T_STRAT_K = 216.65
 _R_JPKGK = 287.05287
 _GAMMA = 1.40
 NO_ADVISORY = -1  # step()'s action for "no speed command" (the plugin's policy none)
-MACH_BAND = (0.1, 2.0)  # vcasormach2tas: a speed strictly inside reads as Mach (settings.casmach_threshold)
 
 # OpenAP rotorcraft EC35 as BlueSky's perfoap.py uses it (resources/performance/OpenAP/rotor/aircraft.json).
 EC35_VMIN_MPS = -20.0
@@ -135,8 +140,6 @@ NO_NEXT_QDR = -999.0  # Route.getnextqdr after the last waypoint
 MAX_ROUTE_WAYPOINTS = 2
 
 DT_S = 1.0
-SPAWN_EPS_S = 1e-9  # env.py spawns a flight when spawn_time <= now + 1e-9
-_CAUSES = ("nmac", "destination", "eta", "stopped_in_los")  # codes 1-4; the episode tracker's precedence, first wins
 
 
 # --- the EC35 on a one-waypoint route, one BlueSky second (aero.py, geo/_geo.py, traffic/*.py) --------------
@@ -377,9 +380,7 @@ class FastVectorEnv:
     A drop-in for `marl_sa.envs.vector.VectorEnv` in training (``workdir`` and ``step_timeout_s`` are accepted
     and unused: there is no BlueSky and no worker). Beyond its interface: ``removals``, the removals of the
     last call as (env, callsign, cause, time_s); `time_s`; `snapshot(k)`, environment k's traffic as a
-    `Snapshot`; ``reset(plans=...)``, the first episode's plan of each environment. ``reference=True`` runs
-    the shared `EpisodeTracker` per environment and second instead of the batched logic: the same results, several
-    times slower (the tests' yardstick).
+    `Snapshot`; ``reset(plans=...)``, the first episode's plan of each environment.
 
     ``plans`` (any iterable of `airspace.EpisodePlan`, read lazily): the plan queue of an evaluation. Every
     episode of every environment takes the queue's next plan (environment order at reset(), then as episodes
@@ -387,13 +388,12 @@ class FastVectorEnv:
     finished episode's dict then also carries the plan's ``case``, ``seed`` and ``index`` and its
     ``queue_index`` (position in the queue); `queue_done` says when every plan's episode has ended, and
     `queue_taken` how many have started. ``limit_s(plan)``: each episode's time limit in seconds, instead of
-    ``config.max_episode_s`` (or the plan's expected duration + the ETA buffer + 1 h). ``plugin_replay``: the
+    ``config.max_episode_s`` (`engine.episode_limit_s`). ``plugin_replay``: the
     evaluation's BlueSky path (the module docstring), not SeparationEnv's.
     """
 
     def __init__(self, n_envs: int, seed: int, config: EnvConfig | None = None, workdir=None,
-                 step_timeout_s: float = 300.0, *, reference: bool = False,
-                 plans: Iterable[airspace.EpisodePlan] | None = None,
+                 step_timeout_s: float = 300.0, *, plans: Iterable[airspace.EpisodePlan] | None = None,
                  limit_s: Callable[[airspace.EpisodePlan], float] | None = None, plugin_replay: bool = False):
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
@@ -401,14 +401,10 @@ class FastVectorEnv:
         _check_supported(self.config)
         self.n_envs = n_envs
         self.seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n_envs)]
-        self.reference = reference
-        ccfg = self.config.rules
-        self._trackers = [EpisodeTracker(ccfg) for _ in range(n_envs)]  # cas_targets; the whole tick if reference
-        ref = metrics.EpisodeMetrics()  # the event definitions of the episode tracker's metrics
-        self._m_radii = (ref.r_pz_m, ref.r_nmac_m, ref.h_pz_m, ref.h_nmac_m)
-        self._m_tol_mps = ref.adherence_tol_mps
         self.n_slots = n_s = airspace.MAX_AIRCRAFT[self.config.case]
         shape = (n_envs, n_s)
+        # The episodes: environment k is the engine's group k, its aircraft the slots k * S + s (flat slots).
+        self._engine = EpisodeEngine(self.config.rules, n_groups=n_envs, n_slots=n_envs * n_s)
 
         def f8(fill=0.0):
             return np.full(shape, fill)
@@ -430,7 +426,6 @@ class FastVectorEnv:
         self._cs = [""] * (n_envs * n_s)  # callsign of flat slot e * S + s
         self._n_created = np.zeros(n_envs, dtype=np.int64)
         self._active, self._lnav = b1(), b1()
-        self._seen, self._lnav_seen = b1(), b1()  # the episode tracker's record: first tick done, LNAV seen on
         self._lat, self._lon, self._hdg, self._tas, self._cas = (f8() for _ in range(5))
         # Flat slot-major (E * S, 2), so that a batch's rows are one gather: east/north m from the centre at the
         # last tick (the snapshot's pos_m) and the ground velocity east/north m/s.
@@ -447,7 +442,6 @@ class FastVectorEnv:
         # Environments whose plan has a route of several waypoints fly fly_route_second; the others fly_second.
         self._routed = np.zeros(n_envs, bool)
         self._any_routed = False
-        self._desired, self._deadline = f8(), f8(np.inf)
         # Per environment: atmosphere at the flight level, centre, clock, episode.
         self._atm = Atmosphere(*(np.ones((n_envs, 1)) for _ in range(3)))
         self._clat, self._clon = np.zeros((n_envs, 1)), np.zeros((n_envs, 1))
@@ -463,12 +457,6 @@ class FastVectorEnv:
         self._rngs = [np.random.default_rng(sd) for sd in self.seeds]
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
         self._centre: tuple[float, float] | None = None  # every plan's centre, when they share one
-        # EpisodeMetrics' sums, per environment.
-        self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_strict_s, self._m_hover_s = (
-            np.zeros(n_envs) for _ in range(6))
-        self._m_density = np.zeros(n_envs, dtype=np.int64)
-        self._m_removed = np.zeros((n_envs, len(_CAUSES)), dtype=np.int64)
-        self._m_nmac_pairs: list[set] = [set() for _ in range(n_envs)]
         # Per step.
         self._reward = f8()
         self._removed = b1()
@@ -479,11 +467,6 @@ class FastVectorEnv:
         self._closed = False
         self.removals: list[tuple[int, str, str, float]] = []
         self._all = np.arange(n_envs)
-        # Reference mode: env.py's own state, per environment.
-        self._slot_by_cs: list[dict[str, int]] = [{} for _ in range(n_envs)]
-        self._ticks: list = [None] * n_envs  # the last Tick
-        self._ref_snap: list = [None] * n_envs  # the last second's snapshot, and what its tick removed
-        self._ref_removed: list[dict] = [{} for _ in range(n_envs)]
         # The plan queue (plans=): each episode takes the next plan; an environment whose queue ran dry stops.
         self._queue: Iterator[airspace.EpisodePlan] | None = iter(plans) if plans is not None else None
         self._queue_taken = 0
@@ -537,9 +520,8 @@ class FastVectorEnv:
         if lowest == NO_ADVISORY:
             advise = actions != NO_ADVISORY
             advised, acts = rows[advise], actions[advise]
-        tick = SimpleNamespace(callsigns=advised, cas_mps=self._cas.ravel()[advised], vmin_mps=EC35_VMIN_MPS,
-                               vmax_mps=EC35_VMAX_MPS)
-        targets = self._trackers[0].cas_targets(tick, acts.astype(np.int64, copy=False))
+        targets = self._engine.cas_targets(self._cas.ravel()[advised], acts.astype(np.int64, copy=False),
+                                           EC35_VMIN_MPS, EC35_VMAX_MPS)
         self._selspd.ravel()[advised] = outside_mach_band(targets)  # as sim.set_cas_targets writes them
 
         self.removals = []
@@ -558,8 +540,7 @@ class FastVectorEnv:
         for k in done.tolist():
             # The time limit takes what still flies out of the sky, without a removal cause.
             self._active[k] = False
-            row = self._trackers[k].summary() if self.reference else self._metrics_row(k)
-            finished = dict(row, env_seed=self.seeds[k], episode=int(self._episode[k]))
+            finished = dict(self._episode_row(k), env_seed=self.seeds[k], episode=int(self._episode[k]))
             if self._queue is not None:
                 plan = self.plans[k]
                 finished.update(case=plan.case, seed=plan.seed, index=plan.index,
@@ -627,12 +608,6 @@ class FastVectorEnv:
             centre_lat_deg=float(self._clat[k, 0]), centre_lon_deg=float(self._clon[k, 0]),
         )
 
-    def route_remaining_m(self, k: int, callsign: str) -> float:
-        """`sim.route_remaining_m` for aircraft ``callsign`` of environment k: through its waypoints left."""
-        s = [self._slot_by_cs[k][callsign]]
-        return float(route_remaining_m(self._lat[k, s], self._lon[k, s], self._route[0][k, s], self._route[1][k, s],
-                                       self._iact[k, s], self._nwp[k, s])[0])
-
     # --- episodes -----------------------------------------------------------------------------------
     def _next_queued(self, k: int) -> None:
         """Environment k starts the queue's next plan, or stops where the queue has run dry: it is no longer
@@ -659,26 +634,13 @@ class FastVectorEnv:
         else:
             plan = airspace.generate(cfg.case, np.random.default_rng(episode_seed), seed=episode_seed)
         self._load_plan(k, plan)
-        if self._limit_of is not None:
-            self._limit[k] = float(self._limit_of(plan))
-        else:
-            self._limit[k] = (cfg.max_episode_s if cfg.max_episode_s is not None
-                              else airspace.expected_duration_s(plan) + cfg.rules.eta_buffer_s + 3600.0)
+        self._limit[k] = (float(self._limit_of(plan)) if self._limit_of is not None
+                          else episode_limit_s(plan, cfg.max_episode_s, cfg.rules.eta_buffer_s))
         self._time[k] = 0.0
         self._n_created[k] = 0
-        for flags in (self._active, self._lnav, self._seen, self._lnav_seen):
-            flags[k] = False
-        for sums in (self._m_los_s, self._m_sim_s, self._m_aircraft_s, self._m_adherent_s, self._m_strict_s,
-                     self._m_hover_s):
-            sums[k] = 0.0
-        self._m_density[k] = 0
-        self._m_removed[k] = 0
-        self._m_nmac_pairs[k] = set()
+        self._active[k] = self._lnav[k] = False
+        self._engine.new_episode(k, slice(k * self.n_slots, (k + 1) * self.n_slots))
         self._view_centre[k] = np.nan
-        self._trackers[k].reset()
-        self._slot_by_cs[k] = {}
-        self._ticks[k] = self._ref_snap[k] = None
-        self._ref_removed[k] = {}
         self._geometry = None
 
     def _load_plan(self, k: int, plan: airspace.EpisodePlan) -> None:
@@ -733,10 +695,6 @@ class FastVectorEnv:
     # --- time ---------------------------------------------------------------------------------------
     def _advance(self, envs: np.ndarray, with_reward: bool) -> None:
         """SeparationEnv._advance for the environments ``envs``: one second, then on through empty sky."""
-        if self.reference:
-            for k in envs.tolist():
-                self._advance_reference(k, with_reward)
-            return
         todo = envs
         while todo.size:
             sub = slice(None) if todo.size == self.n_envs else todo
@@ -768,7 +726,7 @@ class FastVectorEnv:
             limit_at = math.ceil(self._limit[k])  # the first tick at or past the limit
             stop = max(now + DT_S, limit_at) if limit_at <= spawn_at else spawn_at
             if stop > now:
-                self._m_sim_s[k] += stop - now  # EpisodeMetrics: dt_s per update, no aircraft
+                self._engine.empty_seconds(k, stop - now)
                 self._time[k] = stop
             if limit_at > spawn_at:
                 go.append(k)
@@ -779,21 +737,15 @@ class FastVectorEnv:
         return self._f_exists[k] & ~self._f_spawned[k] & (self._f_spawn_s[k] <= self._time[k] + SPAWN_EPS_S)
 
     def _spawn(self, k: int, due_flights: np.ndarray, occupied_m: np.ndarray) -> None:
-        """env.py's _spawn_due: each due flight, in plan order, spawns unless its spawn point is within
-        SPAWN_CLEARANCE_M of an aircraft in the sky (or one spawned before it now); else it waits."""
+        """env.py's _spawn_due: the due flights, in plan order, that `engine.clear_to_spawn` lets go among the
+        aircraft ``occupied_m`` (east/north m) spawn; the others wait. Under plugin_replay each is recorded as the
+        plugin's create hook records it: its desired CAS is the CAS it is created with."""
         plan = self.plans[k]
-        for f in due_flights.tolist():
-            spawn_m = self._f_xy0[k, f]
-            d_m = np.hypot(occupied_m[:, 0] - spawn_m[0], occupied_m[:, 1] - spawn_m[1])
-            if d_m.size and d_m.min() < SPAWN_CLEARANCE_M:
-                continue
-            occupied_m = np.vstack([occupied_m, spawn_m[None, :]])
+        for f in due_flights[clear_to_spawn(self._f_xy0[k, due_flights], occupied_m)].tolist():
             s = int(self._n_created[k])
             self._n_created[k] += 1
             self._f_spawned[k, f] = True
-            cs = plan.flights[f].callsign
-            self._cs[k * self.n_slots + s] = cs
-            self._slot_by_cs[k][cs] = s
+            self._cs[k * self.n_slots + s] = plan.flights[f].callsign
             self._lat[k, s], self._lon[k, s] = self._f_lat0[k, f], self._f_lon0[k, f]
             self._hdg[k, s], self._tas[k, s] = self._f_hdg0[k, f], self._f_tas0[k, f]
             self._cas[k, s] = self._selspd[k, s] = self._f_cas0[k, f]
@@ -806,7 +758,8 @@ class FastVectorEnv:
             self._turndist[k, s] = self._f_turndist[k, f]
             self._aptrk[k, s] = self._f_hdg0[k, f]  # Autopilot.create: trk = the CRE heading
             self._active[k, s] = self._lnav[k, s] = True
-            self._seen[k, s] = self._lnav_seen[k, s] = False
+            if self.plugin_replay:
+                self._engine.record(k * self.n_slots + s, self._selspd[k, s])
         left = self._f_exists[k] & ~self._f_spawned[k]
         self._next_due_s[k] = self._f_spawn_s[k][left].min() if left.any() else np.inf
 
@@ -858,22 +811,18 @@ class FastVectorEnv:
             for a, value in zip(self._leg, active, strict=True):
                 a.ravel()[f] = value
 
-    # --- the episode tracker's second, batched -----------------------------------------------------------
+    # --- the episode engine's second, every environment at once ---------------------------------------------
     def _tick(self, sub, envs: np.ndarray, with_reward: bool) -> None:
-        """EpisodeTracker.update for the environments ``envs`` (= ``sub``): metrics, reward, removals."""
+        """The engine's second for the environments ``envs`` (= ``sub``): records, metrics, reward, removals."""
         n_s = self.n_slots
         self._geometry = None
         act = self._active[sub]
-        new = act & ~self._seen[sub]
-        if new.any():
-            self._first_seen(sub, new)
-        self._m_sim_s[sub] += DT_S
         if not act.any():
+            self._engine.empty_seconds(sub, DT_S)
             return
         # env-major, creation order
         flat = np.flatnonzero(act) if envs.size == self.n_envs else (envs[:, None] * n_s + np.arange(n_s))[act]
         env_of = flat // n_s
-        cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
         lat, lon = self._lat.ravel()[flat], self._lon.ravel()[flat]
         if self.plugin_replay:
             pos, vel = self._view(sub, flat, env_of, lat, lon)
@@ -884,58 +833,40 @@ class FastVectorEnv:
         self._pos[flat] = pos
         alt = self._alt.ravel()[flat]
 
-        # The geometry once for metrics, reward and the next batch's features, as the episode tracker shares it;
-        # each environment's own pairs only.
+        def route_m(rows: np.ndarray) -> np.ndarray:
+            """The route left of rows ``rows`` (sim.route_remaining_m)."""
+            f = flat[rows]
+            if self._any_routed:
+                n_w = MAX_ROUTE_WAYPOINTS
+                return route_remaining_m(self._lat.ravel()[f], self._lon.ravel()[f], self._route[0].reshape(-1, n_w)[f],
+                                         self._route[1].reshape(-1, n_w)[f], self._iact.ravel()[f],
+                                         self._nwp.ravel()[f])
+            return to_end_m(rows)  # one waypoint each: route_remaining_m's first leg alone, the same bits
+
+        def to_end_m(rows: np.ndarray) -> np.ndarray:
+            """The distance to the active waypoint of rows ``rows``: their last one when LNAV has gone off."""
+            f = flat[rows]
+            return _remaining_m(self._wplat.ravel()[f], self._wplon.ravel()[f], self._lat.ravel()[f],
+                                self._lon.ravel()[f])
+
+        # The geometry once for metrics, reward and the next batch's features; each environment's own pairs only.
         pairs = metrics.pairwise_groups(pos, vel, alt, env_of)
-        # EpisodeMetrics.update, summed per environment.
-        los, nmac = pairs.separation_masks(*self._m_radii, alt)
-        n = act.sum(axis=1)
-        self._m_aircraft_s[sub] += n
-        self._m_density[sub] = np.maximum(self._m_density[sub], n)
-        abs_deviation = np.abs(cas - desired)  # once for the adherence and the reward, as the episode tracker does
-        adherent = np.bincount(env_of, metrics.adherent(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
-        strict = np.bincount(env_of, metrics.adherent_strict(abs_deviation, self._m_tol_mps), minlength=self.n_envs)
-        los_pairs = 0.5 * np.bincount(env_of, los.sum(axis=1), minlength=self.n_envs)
-        self._m_adherent_s[sub] += adherent[sub]
-        self._m_strict_s[sub] += strict[sub]
-        self._m_hover_s[sub] += np.bincount(env_of, cas < HOVER_CAS_MPS, minlength=self.n_envs)[sub]
-        self._m_los_s[sub] += los_pairs[sub]
-        in_nmac = nmac.any(axis=1)
-        if in_nmac.any():
-            for i, j in zip(*pairs.partners(nmac), strict=True):
-                self._m_nmac_pairs[env_of[i]].add(tuple(sorted((self._cs[flat[i]], self._cs[flat[j]]))))
-
-        cfg = self.config.rules
+        # LNAV goes off only past the last waypoint here, and every flight has a route: no n_wp, active_wp.
+        sky = Sky(flat, env_of, self._time, self._cas.ravel()[flat], self._tas.ravel()[flat], _SPEED_SPAN_MPS,
+                  self._lnav.ravel()[flat])
+        second = self._engine.second(sky, pairs, alt, stepped=sub, route_m=route_m, to_end_m=to_end_m,
+                                     with_reward=with_reward)
         if with_reward:
-            rc = cfg.reward
-            r_los, r_nmac = pairs.separation_masks(rc.r_pz_m, rc.r_nmac_m, rc.h_pz_m, rc.h_nmac_m, alt)
-            terms = reward_of(pairs, abs_deviation, _SPEED_SPAN_MPS - rc.v_min_mps, rc, alt, r_los, r_nmac)
-            self._reward.ravel()[flat] = terms.reward
-
-        cause = np.zeros(flat.size, np.int8)  # written in reverse precedence, so that the first cause wins
-        if cfg.remove_stopped_in_los:
-            cause[los.any(axis=1) & (cas <= cfg.step_mps)] = 4
-        if cfg.remove_eta:
-            cause[self._time[env_of] > self._deadline.ravel()[flat]] = 3
-        if cfg.remove_destination and not self._lnav[sub][act].all():
-            arrived = ~self._lnav.ravel()[flat] & self._lnav_seen.ravel()[flat]
-            if arrived.any():
-                f = flat[arrived]
-                near = _remaining_m(self._wplat.ravel()[f], self._wplon.ravel()[f], self._lat.ravel()[f],
-                                    self._lon.ravel()[f]) <= cfg.arrival_radius_m
-                cause[np.flatnonzero(arrived)[near]] = 2
-        if cfg.remove_nmac:
-            cause[in_nmac] = 1
-        gone = np.flatnonzero(cause)
+            self._reward.ravel()[flat] = second.reward
+        gone = second.gone
         if gone.size:
             for r in gone.tolist():
-                k, code = int(env_of[r]), int(cause[r])
-                self._m_removed[k, code - 1] += 1
-                self.removals.append((k, self._cs[flat[r]], _CAUSES[code - 1], float(self._time[k])))
+                k = int(env_of[r])
+                self.removals.append((k, self._cs[flat[r]], REMOVAL_CAUSES[second.cause[r] - 1], float(self._time[k])))
             self._active.ravel()[flat[gone]] = False
             self._removed.ravel()[flat[gone]] = True
         if envs.size == self.n_envs:
-            self._geometry = (np.delete(flat, gone), pairs.subset(cause == 0)) if gone.size else (flat, pairs)
+            self._geometry = (np.delete(flat, gone), pairs.subset(second.cause == 0)) if gone.size else (flat, pairs)
 
     def _view(self, sub, flat: np.ndarray, env_of: np.ndarray, lat: np.ndarray, lon: np.ndarray):
         """The plugin's local view of the aircraft ``flat`` (positions, velocities; headings into _view_hdg).
@@ -952,85 +883,9 @@ class FastVectorEnv:
         self._view_vel[flat] = vel
         return pos, vel
 
-    def _first_seen(self, sub, new: np.ndarray) -> None:
-        """The episode tracker's record of an aircraft: desired CAS = CAS now (the plugin: the CAS it was created with,
-        its selected speed until its first advisory); the deadline from the route left."""
-        cas, tas = self._cas[sub], self._tas[sub]
-        desired = self._selspd[sub] if self.plugin_replay else cas
-        if self._any_routed:
-            length_m = route_remaining_m(self._lat[sub], self._lon[sub], self._route[0][sub], self._route[1][sub],
-                                         self._iact[sub], self._nwp[sub])
-        else:  # one waypoint each: route_remaining_m's first leg alone, the same bits
-            length_m = _remaining_m(self._wplat[sub], self._wplon[sub], self._lat[sub], self._lon[sub])
-        ratio = np.where(cas > 1.0, tas / np.where(cas > 1.0, cas, 1.0), 1.0)
-        deadline = (self._time[sub][:, None] + length_m / np.maximum(desired * ratio, 1.0)
-                    + self.config.rules.eta_buffer_s)
-        self._desired[sub] = np.where(new, desired, self._desired[sub])
-        self._deadline[sub] = np.where(new, deadline, self._deadline[sub])
-        self._seen[sub] |= new
-        # LNAV is on from the spawn until the waypoint, so "LNAV seen on" is decided in the first tick.
-        self._lnav_seen[sub] |= new & self._lnav[sub]
-
-    def _metrics_row(self, k: int) -> dict:
-        """EpisodeMetrics.as_row of environment k's episode."""
-        aircraft_s = float(self._m_aircraft_s[k])
-        row = {
-            "nmacs": len(self._m_nmac_pairs[k]),
-            "los_time_s": float(self._m_los_s[k]),
-            "speed_adherence": float(self._m_adherent_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
-            "speed_adherence_strict": float(self._m_strict_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
-            "density": int(self._m_density[k]),
-            "aircraft": int(self._seen[k].sum()),
-            "sim_time_s": float(self._m_sim_s[k]),
-            "hover_share": float(self._m_hover_s[k]) / aircraft_s if aircraft_s > 0 else float("nan"),
-        }
-        for cause in metrics.STANDARD_REMOVAL_CAUSES:
-            row[f"removed_{cause}"] = int(self._m_removed[k, _CAUSES.index(cause)])
-        return row
-
-    # --- the same second as env.py and the shared EpisodeTracker run it (reference mode) ------------------
-    def _advance_reference(self, k: int, with_reward: bool) -> None:
-        """SeparationEnv._advance for environment k, second by second, with its own `EpisodeTracker`."""
-        sub = np.array([k])
-        tracker = self._trackers[k]
-        while True:
-            due = self._due(k)
-            if due.any():
-                snap, removed = self._ref_snap[k], self._ref_removed[k]  # env.py's _sky_positions_m
-                if snap is None or snap.n == 0 or self.plugin_replay:
-                    occupied = _NOWHERE
-                else:
-                    occupied = snap.pos_m[[cs not in removed for cs in snap.callsigns]]
-                created = int(self._n_created[k])
-                self._spawn(k, np.flatnonzero(due), occupied)
-                if self.plugin_replay:  # the plugin's create hook: desired CAS = the CAS of CRE
-                    for s in range(created, int(self._n_created[k])):
-                        tracker.register(self._cs[k * self.n_slots + s], float(self._selspd[k, s]))
-            self._fly(sub)
-            self._time[sub] += DT_S
-            snap = self.snapshot(k)
-            if self.plugin_replay and snap.n:  # advisor.Host._tick: its centre, then its local view
-                if np.isnan(self._view_centre[k, 0]):
-                    self._view_centre[k] = float(snap.lat_deg.mean()), float(snap.lon_deg.mean())
-                pos, vel, hdg = plugin_view(snap.lat_deg, snap.lon_deg, snap.vel_mps, snap.heading_deg,
-                                            *self._view_centre[k])
-                snap = replace(snap, pos_m=pos, vel_mps=vel, heading_deg=hdg, centre_lat_deg=self._view_centre[k, 0],
-                               centre_lon_deg=self._view_centre[k, 1])
-            tick = tracker.update(snap, with_reward=True, route_remaining_m=lambda cs: self.route_remaining_m(k, cs))
-            for cs, cause in tick.removed.items():
-                s = self._slot_by_cs[k][cs]
-                self._active[k, s] = False
-                self._removed[k, s] = True
-                self.removals.append((k, cs, cause, tick.time_s))
-            if with_reward:
-                for cs, value in tick.rewards.items():
-                    self._reward[k, self._slot_by_cs[k][cs]] = value
-                with_reward = False
-            self._ref_snap[k], self._ref_removed[k] = snap, tick.removed
-            pending = self._next_due_s[k] < np.inf
-            if tick.callsigns or not pending or tick.time_s >= self._limit[k]:
-                break
-        self._ticks[k] = tick
+    def _episode_row(self, k: int) -> dict:
+        """The metrics row of environment k's episode (`metrics.EpisodeSums.as_row`)."""
+        return self._engine.metrics.as_row(k)
 
     # --- batch --------------------------------------------------------------------------------------
     def _batch(self) -> Batch:
@@ -1057,38 +912,19 @@ class FastVectorEnv:
             flat = np.flatnonzero(self._active.ravel())
         else:
             flat = (envs[:, None] * self.n_slots + np.arange(self.n_slots))[self._active[envs]]
-        if self.reference:
-            return (flat, *self._observe_reference(flat, envs))
         ccfg = self.config.rules
         if self._geometry is not None and np.array_equal(self._geometry[0], flat):
             pairs = self._geometry[1]
         else:  # environments that started an episode since the last tick of them all: their positions now
             vel = self._view_vel if self.plugin_replay else self._vel
             pairs = metrics.pairwise_groups(self._pos[flat], vel[flat], self._alt.ravel()[flat], flat // self.n_slots)
-        cas, desired = self._cas.ravel()[flat], self._desired.ravel()[flat]
+        cas, desired = self._cas.ravel()[flat], self._engine.desired_cas_mps[flat]
         hdg = self._view_hdg if self.plugin_replay else self._hdg.ravel()
         obs = features.observe_pairs(
             pairs, hdg[flat], features.ownship_columns(cas, cas - desired), ccfg.max_range_m,
             ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt.ravel()[flat], max_vertical_m=ccfg.max_vertical_m,
         )
         return flat, obs.ownship, obs.intruders, obs.mask
-
-    def _observe_reference(self, flat: np.ndarray, envs: np.ndarray):
-        """The rows of the environments' last Ticks, stacked as VectorEnv's _assemble does."""
-        ticks = [self._ticks[k] for k in envs.tolist() if self._ticks[k] is not None]
-        k_max = max((t.intruders.shape[1] for t in ticks), default=0)
-        ownship = np.zeros((flat.size, OWNSHIP_DIM), np.float32)
-        intruders = np.zeros((flat.size, k_max, INTRUDER_DIM), np.float32)
-        mask = np.zeros((flat.size, k_max), bool)
-        row = 0
-        for t in ticks:
-            n, kk = t.intruders.shape[:2]
-            assert list(t.callsigns) == [self._cs[f] for f in flat[row:row + n]], "a tick's rows are its slots"
-            ownship[row:row + n] = t.ownship
-            intruders[row:row + n, :kk] = t.intruders
-            mask[row:row + n, :kk] = t.mask
-            row += n
-        return ownship, intruders, mask
 
 
 _NOWHERE = np.zeros((0, 2))  # no aircraft in the sky to keep a spawn point clear of
@@ -1097,16 +933,6 @@ _NOWHERE = np.zeros((0, 2))  # no aircraft in the sky to keep a spawn point clea
 def _empty_batch() -> Batch:
     return Batch(np.zeros((0, OWNSHIP_DIM), np.float32), np.zeros((0, 0, INTRUDER_DIM), np.float32),
                  np.zeros((0, 0), bool), np.zeros(0, np.int64), np.zeros(0, np.int64), [])
-
-
-def outside_mach_band(cas_mps: np.ndarray) -> np.ndarray:
-    """sim.set_cas_targets' guard: a target BlueSky would read as Mach (in MACH_BAND) goes to the nearer of
-    hover (0) and the band's top."""
-    band = (cas_mps > MACH_BAND[0]) & (cas_mps < MACH_BAND[1])
-    if band.any():
-        cas_mps = cas_mps.copy()
-        cas_mps[band] = np.where(cas_mps[band] < 0.5 * MACH_BAND[1], 0.0, MACH_BAND[1])
-    return cas_mps
 
 
 def _remaining_m(wplat_deg, wplon_deg, lat_deg, lon_deg):

@@ -1,5 +1,5 @@
-"""What the environments share with the fast backend, below all of them: the environment's config, the
-spawn clearance, and the batches a vector environment hands the trainer.
+"""What the environments share with the fast backend, below all of them: the environment's config and the
+batches a vector environment hands the trainer.
 
 ``Batch`` rows are every agent of every environment (ownship ``[B, OWNSHIP_DIM]``, intruders
 ``[B, K, INTRUDER_DIM]``, mask ``[B, K]``; :mod:`marl_sa.core.obs_spec`); ``VecStep`` is one lockstep second
@@ -15,11 +15,7 @@ import numpy as np
 
 from marl_sa.adapter import sim
 from marl_sa.core import airspace
-from marl_sa.core.episode import EpisodeRules
-
-# A new aircraft is not put within this distance of one already there (an aircraft hovering at the entry):
-# the plans' own spacing keeps nominal traffic at least this far apart, so only stopped traffic delays a spawn.
-SPAWN_CLEARANCE_M = airspace.C_SPAWN_CLEARANCE_M
+from marl_sa.core.engine import EpisodeRules
 
 
 @dataclass(frozen=True)
@@ -27,7 +23,7 @@ class EnvConfig:
     """An environment's episode generator and limits."""
 
     case: str = "training"  # any airspace case: training, a, b, c
-    max_episode_s: float | None = None  # truncate here; None: the plan's natural end + 1 h of margin
+    max_episode_s: float | None = None  # truncate here; None: engine.episode_limit_s, the plan's end + 1 h
     rules: EpisodeRules = field(default_factory=EpisodeRules)
     settings: sim.SimSettings = field(default_factory=sim.SimSettings)
     # Fly this episode at every reset instead of drawing one from the case (a benchmark, a fixed scenario);
