@@ -480,8 +480,10 @@ class ReferenceEnv(FastVectorEnv):
                 self._removed[k, s] = True
                 self.removals.append((k, cs, cause, tick.time_s))
             if with_reward:
+                in_nmac = {cs for pair in tick.events.nmac_pairs for cs in pair}
                 for cs, value in tick.rewards.items():
                     self._reward[k, self.slot_by_cs[k][cs]] = value
+                    self._in_nmac[k, self.slot_by_cs[k][cs]] = cs in in_nmac
                 with_reward = False
             self.last[k] = (snap, tick.removed)
             pending = self._next_due_s[k] < np.inf
@@ -545,7 +547,7 @@ def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease
     assert same_batch(fast[0][0], ref[0][0])
     causes, n_final, n_episodes, on_boundary = set(), 0, 0, False
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
-        assert np.array_equal(f.rewards, r.rewards), t
+        assert np.array_equal(f.rewards, r.rewards) and np.array_equal(f.nmac, r.nmac), t
         assert np.array_equal(f.terminated, r.terminated) and np.array_equal(f.truncated, r.truncated), t
         assert same_batch(f.batch, r.batch) and same_batch(f.final, r.final), t
         assert f_rem == r_rem, t
@@ -580,6 +582,7 @@ def test_batched_tick_is_the_shared_controller_on_constructed_events():
     assert len(fast) == len(ref)
     for (f, f_rem), (r, r_rem) in zip(fast, ref, strict=True):
         assert np.array_equal(f.rewards, r.rewards) and same_batch(f.batch, r.batch) and f_rem == r_rem
+        assert np.array_equal(f.nmac, r.nmac)
     assert all(map(same_row, fast[-1][0].episodes, ref[-1][0].episodes))
     removals = {cs: (cause, t) for step in fast for _, cs, cause, t in step[1]}
     assert removals["AC000"][0] == removals["AC001"][0] == "nmac" and removals["AC002"][0] == "eta"
@@ -630,7 +633,7 @@ def test_batched_routes_are_the_shared_controller(plugin_replay):
     assert same_batch(fast[0][0], ref[0][0])
     causes, cases = set(), set()
     for t, ((f, f_rem), (r, r_rem)) in enumerate(zip(fast[1:], ref[1:], strict=True)):
-        assert np.array_equal(f.rewards, r.rewards), t
+        assert np.array_equal(f.rewards, r.rewards) and np.array_equal(f.nmac, r.nmac), t
         assert np.array_equal(f.terminated, r.terminated) and np.array_equal(f.truncated, r.truncated), t
         assert same_batch(f.batch, r.batch) and same_batch(f.final, r.final), t
         assert f_rem == r_rem, t

@@ -270,6 +270,16 @@ def test_rollout_links_agents_and_bootstraps_only_survivors():
     assert stats["transitions"] == 4
 
 
+def test_rollout_counts_nmacs_from_the_engines_events():
+    """nmacs: the rows an environment reports in an NMAC (VecStep.nmac), two aircraft a pair; a reward at the NMAC
+    penalty without the event is no NMAC."""
+    ro = Rollout()
+    a, b, c = (0, 0, "A"), (0, 0, "B"), (0, 0, "C")
+    ro.add(*_step([a, b, c], [True, True, False], [False] * 3, [0.0] * 3, [-100.0] * 3), nmac=[True, True, False])
+    _, stats = ro.build([c], np.zeros(1), PPOConfig())
+    assert stats["nmacs"] == 1
+
+
 def test_rollout_bootstraps_a_time_limit_truncation_from_its_last_observation():
     ro = Rollout()
     a, b = (0, 0, "A"), (0, 0, "B")

@@ -50,6 +50,7 @@ class StepOut(NamedTuple):
     rewards: np.ndarray  # per agent that acted, in its row order
     terminated: np.ndarray
     truncated: np.ndarray
+    nmac: np.ndarray  # per agent that acted: in an NMAC in the second it acted for
     removed: dict[str, str]
     truncate: bool  # the episode hit its time limit
     done: bool  # no agent left: the episode is over
@@ -173,6 +174,9 @@ class SeparationEnv(ParallelEnv):
             rewards = np.fromiter((first.rewards.get(a, 0.0) for a in acting), dtype=np.float64, count=n)
         terminated = (np.fromiter((a in removed for a in acting), dtype=bool, count=n) if removed
                       else np.zeros(n, dtype=bool))
+        in_nmac = {cs for pair in first.events.nmac_pairs for cs in pair}
+        nmac = (np.fromiter((a in in_nmac for a in acting), dtype=bool, count=n) if in_nmac
+                else np.zeros(n, dtype=bool))
         truncated = ~terminated & truncate
         if truncate:
             # The time limit ends the episode: what still flies leaves the sky, and the tick keeps the
@@ -187,7 +191,7 @@ class SeparationEnv(ParallelEnv):
         else:
             self.agents = list(last.callsigns)
         done = not self.agents
-        return StepOut(last, rewards, terminated, truncated, removed, truncate, done,
+        return StepOut(last, rewards, terminated, truncated, nmac, removed, truncate, done,
                        self.tracker.summary() if done else None)
 
     def _advance(self) -> tuple[Tick, Tick]:

@@ -457,8 +457,9 @@ class FastVectorEnv:
         self._rngs = [np.random.default_rng(sd) for sd in self.seeds]
         self.plans: list[airspace.EpisodePlan | None] = [None] * n_envs
         self._centre: tuple[float, float] | None = None  # every plan's centre, when they share one
-        # Per step.
+        # Per step: the first second's reward, NMAC and removal of each aircraft.
         self._reward = f8()
+        self._in_nmac = b1()
         self._removed = b1()
         self._rows: np.ndarray | None = None  # flat slot of each batch row; None until reset()
         # (flat slots, their PairGeometry) of the last tick of every environment, less what it removed: the
@@ -529,6 +530,7 @@ class FastVectorEnv:
         if self._running.size:
             self._advance(self._running, with_reward=True)
         rewards = self._reward.ravel()[rows]
+        nmac = self._in_nmac.ravel()[rows]
         terminated = self._removed.ravel()[rows]
         truncate = self._time >= self._limit
         truncated = ~terminated & truncate[rows // self.n_slots]
@@ -555,7 +557,7 @@ class FastVectorEnv:
             restarted = done[~self._stopped[done]]
             if restarted.size:
                 self._advance(restarted, with_reward=False)
-        return VecStep(rewards, terminated, truncated, self._batch(), episodes, final)
+        return VecStep(rewards, terminated, truncated, self._batch(), episodes, final, nmac)
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Nothing to stop (no worker, no BlueSky); step() refuses from now on, as VectorEnv's does."""
@@ -858,6 +860,7 @@ class FastVectorEnv:
                                      with_reward=with_reward)
         if with_reward:
             self._reward.ravel()[flat] = second.reward
+            self._in_nmac.ravel()[flat] = second.in_nmac
         gone = second.gone
         if gone.size:
             for r in gone.tolist():

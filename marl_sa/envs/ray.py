@@ -145,7 +145,7 @@ class EnvShard:
         answers = []
         for j, pack in enumerate(self._packs(out.batch)):
             a, b = bounds[j], bounds[j + 1]
-            flags = np.stack([out.terminated[a:b], out.truncated[a:b]]).tobytes()
+            flags = np.stack([out.terminated[a:b], out.truncated[a:b], out.nmac[a:b]]).tobytes()
             if j in finished:
                 self.episode[j] += 1
             answers.append((out.rewards[a:b].tobytes(), flags, finished.get(j), finals[j], int(self.episode[j]), pack))

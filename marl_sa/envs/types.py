@@ -76,3 +76,6 @@ class VecStep(NamedTuple):
     # in the same order, with the env, episode and callsign it had in the previous batch (VectorEnv always
     # gives a Batch, with no rows in most steps).
     final: Batch | None = None
+    # [B_prev] bool: the row's aircraft was in an NMAC in the second it acted for (the episode engine's event, in
+    # the metrics' zones): what the trainer counts NMACs by.
+    nmac: np.ndarray | None = None

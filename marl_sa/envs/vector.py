@@ -7,7 +7,8 @@ with the environment, episode and callsign of each row. A finished environment i
 process, so every step is one simulated second of every environment. Seeds per environment derive from one
 seed in the parent.
 
-Rows that acted get ``rewards``, ``terminated`` and ``truncated`` in the order of the batch they acted on.
+Rows that acted get ``rewards``, ``terminated``, ``truncated`` and ``nmac`` in the order of the batch they acted
+on.
 A terminated row needs no next value; a truncated one (the episode's time limit) does, and since its
 environment has already moved on to a new episode, its last observation comes back in ``VecStep.final``.
 """
@@ -99,7 +100,7 @@ class _Server:
             finished = dict(out.episode, env_seed=self.seed, episode=self.episode)
             self.episode += 1
             env.reset()
-        flags = np.stack([out.terminated, out.truncated]).tobytes()
+        flags = np.stack([out.terminated, out.truncated, out.nmac]).tobytes()
         return out.rewards.tobytes(), flags, finished, final, self.episode, _pack(env.tick)
 
 
@@ -290,7 +291,7 @@ class VectorEnv:
         for k in range(self.n_envs):
             r, f, finished, final, episode, pack = self._recv(k, self.step_timeout_s)
             rewards.append(r)
-            flags.append(np.frombuffer(f, bool).reshape(2, -1))
+            flags.append(np.frombuffer(f, bool).reshape(3, -1))  # terminated, truncated, nmac
             packs.append(_unpack(pack))
             if final is not None:
                 finals.append(_unpack(final))
@@ -304,7 +305,7 @@ class VectorEnv:
                        else _NO_ROWS)
         flags = np.concatenate(flags, axis=1)
         return VecStep(np.frombuffer(b"".join(rewards), np.float64).copy(), flags[0], flags[1],
-                       _assemble(packs, range(self.n_envs), self._episode), episodes, final_batch)
+                       _assemble(packs, range(self.n_envs), self._episode), episodes, final_batch, flags[2])
 
     def _batch(self, packs) -> Batch:
         self._rows = [len(p[0]) for p in packs]

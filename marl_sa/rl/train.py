@@ -44,9 +44,6 @@ from marl_sa.rl.policy import DEVICES, KINDS, PolicyConfig, act_on_logits, compi
 from marl_sa.rl.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 
 BACKENDS = ("bluesky", "fast")
-# The reward an aircraft gets in NMAC, and nowhere else while alpha_conflict + alpha_los < nmac_penalty (the floor
-# of the conflict terms): counting it counts NMAC aircraft in the rollout, since a VecStep carries no removal cause.
-NMAC_REWARD = -DEFAULT_REWARD_CONFIG.nmac_penalty
 REWARD_WEIGHTS = ("alpha_v", "alpha_conflict", "alpha_los")  # the RewardConfig weights a run may set
 REWARD_FIELDS = (*REWARD_WEIGHTS, "lookahead_s")  # and the look-ahead L
 METRIC_COLUMNS = (
@@ -407,14 +404,17 @@ class Rollout:
     def __init__(self):
         self.steps = []  # per step: dict of arrays for its rows
 
-    def add(self, batch, actions, log_probs, values, rewards, terminated, truncated, final_values=None) -> None:
-        """One step; ``final_values`` = V(last observation) of the truncated rows, in their order."""
+    def add(self, batch, actions, log_probs, values, rewards, terminated, truncated, final_values=None, *,
+            nmac=None) -> None:
+        """One step; ``final_values`` = V(last observation) of the truncated rows, in their order; ``nmac`` (bool,
+        one per row: `VecStep.nmac`) which rows were in an NMAC in that step (None: none were)."""
         k = int(batch.mask.sum(axis=1).max()) if len(batch.callsigns) else 0
         self.steps.append(dict(
             ownship=batch.ownship, intruders=batch.intruders[:, :k], mask=batch.mask[:, :k],
             keys=list(zip(batch.env_index.tolist(), batch.episode.tolist(), batch.callsigns, strict=True)),
             actions=actions, log_probs=log_probs, values=values, rewards=rewards,
             terminated=terminated, truncated=truncated,
+            nmac=np.zeros(len(rewards), bool) if nmac is None else np.asarray(nmac, bool),
             final_values=np.zeros(0) if final_values is None else np.asarray(final_values),
         ))
 
@@ -453,7 +453,7 @@ class Rollout:
                     done[i] = nxt is None  # rollout end: truncated, bootstrapped with V(final obs)
 
         cat = {name: np.concatenate([s[name] for s in self.steps]) for name in
-               ("actions", "log_probs", "values", "rewards", "terminated")}
+               ("actions", "log_probs", "values", "rewards", "terminated", "nmac")}
         # Agent-major, time-ordered: every trajectory consecutive, as gae() expects.
         perm = np.lexsort((order_t, agent))
         adv_p, ret_p = gae(cat["rewards"][perm], cat["values"][perm], next_value[perm],
@@ -482,13 +482,13 @@ class Rollout:
             advantages=torch.from_numpy(advantages.astype(np.float32)),
             returns=torch.from_numpy(returns.astype(np.float32)),
         )
-        # The rollout's safety and speed figures, from what the agents observed and received.
+        # The rollout's safety and speed figures, from the episode engine's NMAC events and what the agents observed.
         los_rows = sum(float(s["intruders"][..., Intruder.LOS][s["mask"]].sum()) for s in self.steps)
         stats = dict(
             transitions=n_total,
             lambda_return=float(returns.mean()) if n_total else math.nan,
             mean_reward=float(cat["rewards"].mean()) if n_total else math.nan,
-            nmacs=int((cat["rewards"] <= NMAC_REWARD).sum()) // 2,
+            nmacs=int(cat["nmac"].sum()) // 2,  # each pair is two aircraft
             los_s=los_rows / 2.0,  # each pair is seen by both aircraft
             speed_adherence=float(adherent(ownship[:, Ownship.SPEED_DEVIATION_MPS]).mean()) if n_total else math.nan,
             hover_share=float((ownship[:, Ownship.CAS_MPS] < HOVER_CAS_MPS).mean()) if n_total else math.nan,
@@ -535,7 +535,8 @@ def collect(vec, batch, model, horizon: int, rollout: Rollout, episodes: list,
         value = value.cpu().numpy()
         values = value if vnorm is None else vnorm.denormalize(value.astype(np.float64))
         rollout.add(batch, actions, log_prob.numpy(), values, out.rewards, out.terminated,
-                    out.truncated, final_values(model, out.final, vnorm) if out.truncated.any() else None)
+                    out.truncated, final_values(model, out.final, vnorm) if out.truncated.any() else None,
+                    nmac=out.nmac)
         episodes.extend(out.episodes)
         batch = out.batch
     return batch
