@@ -172,6 +172,28 @@ def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     assert res.returncode != 0 and "--init-from" in res.stderr
 
 
+def test_a_value_normalised_policy_carries_its_statistics_into_a_continuation(tmp_path):
+    # The value head predicts (V - mean) / std: a continuation that restarted the statistics would read it
+    # in the wrong units for its first updates.
+    first = tmp_path / "first"
+    res = _train(first, "--updates", "1", "--backend", "fast", "--value-norm", "true")
+    assert res.returncode == 0, res.stderr[-3000:]
+    stats = load_policy(first / "policy")[2]["value_norm"]
+    assert stats["weight"] > 0.0
+    second = tmp_path / "second"
+    res = _train(second, "--updates", "1", "--backend", "fast", "--value-norm", "true",
+                 "--init-from", str(first / "policy"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "value-normalisation" not in res.stderr
+    after = load_policy(second / "policy")[2]["value_norm"]
+    # One more update of the debiased average: 1 - beta^2 of weight, not the 1 - beta of a fresh start.
+    assert after["weight"] == pytest.approx(stats["beta"] * stats["weight"] + 1.0 - stats["beta"])
+    # A policy without statistics still continues, and says that they start afresh.
+    res = _train(tmp_path / "third", "--updates", "1", "--backend", "fast", "--value-norm", "true",
+                 "--init-from", "checkpoints/transformer-1-paper-scale/policy")
+    assert res.returncode == 0 and "start afresh" in res.stderr, res.stderr[-3000:]
+
+
 def test_reward_weights_reach_the_training_environments():
     from marl_sa.rl.train import Args, make_vector_env
 

@@ -593,14 +593,20 @@ def train(args: Args) -> Path:
     torch.manual_seed(args.seed)
     pcfg = args.policy_cfg()
     model = make_policy(pcfg)  # on the CPU, from the CPU RNG: the same initial weights on every device
-    if args.init_from is not None:
-        _init_weights(model, args.init_from)
+    init_extra = _init_weights(model, args.init_from) if args.init_from is not None else {}
     model.to(device)
     optimizer = make_optimizer(model, args.ppo)
     if args.compile:
         compile_encoder(model)
     generator = torch.Generator().manual_seed(args.seed)
     vnorm = ValueNormalizer() if args.ppo.value_norm else None
+    if vnorm is not None and args.init_from is not None:
+        # The value head of a value-normalised policy predicts (V - mean) / std: its statistics come with it.
+        if "value_norm" in init_extra:
+            vnorm = ValueNormalizer(**init_extra["value_norm"])
+        else:
+            print(f"--init-from: {args.init_from} holds no value-normalisation statistics; they start afresh",
+                  file=sys.stderr)
     start = 0
     log = None  # the metrics.csv lines committed with the checkpoint
     if args.resume:
@@ -719,7 +725,10 @@ def train(args: Args) -> Path:
     if 0 < done < args.updates:  # stopped early: the weights in memory may be half an update on
         checkpoint.export_policy(ckpt, out / "policy")
     elif done >= args.updates:
-        checkpoint.save_policy(out / "policy", model, pcfg, {"update": done, "args": args.to_dict()})
+        final = {"update": done, "args": args.to_dict()}
+        if vnorm is not None:
+            final["value_norm"] = vnorm.to_dict()
+        checkpoint.save_policy(out / "policy", model, pcfg, final)
     if failure is not None:
         summary, _, worker_traceback = str(failure).partition("\n")
         if worker_traceback:
@@ -743,16 +752,18 @@ def hyperparameters_markdown(run_config: dict, device: torch.device) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{name}|{value}|" for name, value in cells)
 
 
-def _init_weights(model, path: str) -> None:
-    """Copy a saved policy's weights into `model`; everything but the ownship-feature setting must match."""
+def _init_weights(model, path: str) -> dict:
+    """Copy a saved policy's weights into `model` (everything but the ownship-feature setting must match);
+    returns the policy's extra data."""
     try:
-        source, cfg, _ = checkpoint.load_policy(path)
+        source, cfg, extra = checkpoint.load_policy(path)
     except checkpoint.CheckpointError as err:
         raise SystemExit(f"--init-from: {err}") from err
     if replace(cfg, signed_speed_deviation=model.cfg.signed_speed_deviation) != model.cfg:
         raise SystemExit(f"--init-from: {path} is a {cfg.to_dict()} policy; this run builds {model.cfg.to_dict()}: "
                          "give --policy and --layers of the saved policy")
     model.load_state_dict(source.state_dict())
+    return extra
 
 
 def _metrics_line(values: dict | None) -> str:
