@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,22 +13,6 @@ from pathlib import Path
 import pytest
 
 from .conftest import REPO
-
-PARENT = r"""
-import multiprocessing as mp, os, sys, time
-from marl_sa.procs import die_with_parent
-
-def child(parent_pid, armed):
-    if armed:
-        die_with_parent(parent_pid, poll_s=0.2)
-    time.sleep(600)
-
-if __name__ == "__main__":
-    p = mp.get_context("spawn").Process(target=child, args=(os.getpid(), sys.argv[1] == "armed"))
-    p.start()
-    print(p.pid, flush=True)
-    time.sleep(600)
-"""
 
 
 def alive(pid: int) -> bool:
@@ -50,12 +35,10 @@ def gone_within(pid: int, timeout_s: float) -> bool:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table in /proc")
 @pytest.mark.parametrize("armed", [True, False], ids=["die_with_parent", "unarmed"])
-def test_a_worker_dies_when_its_parent_is_killed(tmp_path, armed):
-    script = tmp_path / "parent.py"
-    script.write_text(PARENT)
+def test_a_worker_dies_when_its_parent_is_killed(armed):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    parent = subprocess.Popen([sys.executable, str(script), "armed" if armed else "plain"], stdout=subprocess.PIPE,
-                              text=True, env=env)
+    parent = subprocess.Popen([sys.executable, "-m", "tests.bluesky_scripts.procs_parent",
+                               json.dumps({"armed": armed})], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
     child = int(parent.stdout.readline())
     try:
         time.sleep(0.5)  # the child is past die_with_parent
