@@ -20,18 +20,6 @@ from .conftest import REPO
 
 pytestmark = pytest.mark.slow
 
-EPISODE = """
-import marl_sa, marl_sa.adapter.sim as sim
-from marl_sa.envs.env import SeparationEnv
-assert marl_sa.__file__.startswith({target!r}), marl_sa.__file__
-env = SeparationEnv()
-obs, info = env.reset(seed=0)
-for _ in range(30):
-    obs, rewards, terminated, truncated, info = env.step({{a: 1 for a in env.agents}})
-print("plugins", sim.PLUGIN_DIR, "agents", len(env.agents))
-"""
-
-
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     root = tmp_path_factory.mktemp("wheel")
@@ -50,8 +38,9 @@ def installed(tmp_path_factory):
 
 def test_an_episode_runs_in_a_clean_folder_from_the_wheel(installed):
     target = str(installed["target"])
-    res = subprocess.run([sys.executable, "-c", EPISODE.format(target=target)], cwd=installed["clean"],
-                         env=installed["env"], capture_output=True, text=True, timeout=300)
+    script = REPO / "tests" / "bluesky_scripts" / "wheel_episode.py"
+    res = subprocess.run([sys.executable, "-P", str(script), target], cwd=installed["clean"], env=installed["env"],
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert f"plugins {target}/marl_sa/bluesky_plugins" in res.stdout
     assert (installed["clean"] / ".bluesky" / "plugins").resolve() == Path(target, "marl_sa", "bluesky_plugins")
