@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
-import json
 import math
 import os
 import re
@@ -38,10 +37,11 @@ from marl_sa.evaluation import scn as SCN
 from marl_sa.evaluation import tables as TABLES
 from marl_sa.procs import clip
 
-from .conftest import REPO
+from .conftest import REPO, run_script
 
 CAS_KT = 110.0
 ALT_FT = 1500.0
+TEST_PLUGINS = REPO / "tests" / "bluesky_scripts" / "plugins"  # BlueSky plugins the tests copy into a workdir
 
 
 def isa_tas_mps(cas_mps: float, alt_m: float) -> float:
@@ -419,22 +419,6 @@ def test_missing_checkpoint_fails_fast_with_one_line(tmp_path):
     assert time.perf_counter() - t0 < 15.0  # no BlueSky was started
 
 
-PARENT_CHECK = r'''
-import contextlib, io, json, sys, time
-from marl_sa.evaluation import cli as E
-args = json.loads(sys.argv[1])
-E.check_policy_files(E.resolve_policies(["none", args["good"]]))
-said = {}
-for name, path in args["bad"]:
-    err = io.StringIO()
-    t0 = time.perf_counter()
-    with contextlib.redirect_stderr(err):
-        code = E.main(["--policy", "none", path, "--cases", "a", "--episodes", "1", "--out", args["out"]])
-    said[name] = (code, err.getvalue(), time.perf_counter() - t0)
-print(json.dumps({"said": said, "torch": "torch" in sys.modules}))
-'''
-
-
 def test_a_policy_bluesky_cannot_load_is_refused_in_the_parent_without_torch(tmp_path):
     """Truncated, another hash, bad JSON, shapes of another config, not a checkpoint: each one line, exit 2, in
     well under a second, nothing written, no BlueSky started, and torch never imported."""
@@ -444,10 +428,7 @@ def test_a_policy_bluesky_cannot_load_is_refused_in_the_parent_without_torch(tmp
     out = tmp_path / "out"
     args = {"good": str(REPO / "checkpoints" / "transformer-1"), "bad": [(n, f"{n}={p}") for n, p in bad],
             "out": str(out)}
-    proc = subprocess.run([sys.executable, "-c", PARENT_CHECK, json.dumps(args)], capture_output=True, text=True,
-                          timeout=120, env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=REPO)
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
+    result = run_script("policy_refusals", cwd=REPO, args=args, timeout_s=120)  # fails on a non-zero exit
     assert result["torch"] is False
     for name, path in bad:
         code, err, wall_s = result["said"][name]
@@ -605,36 +586,12 @@ def test_files_that_set_up_bluesky_resolution_get_a_bluesky_of_their_own(tmp_pat
     assert not alone.fits(jobs["own"]) and not alone.fits(jobs["plain"])
 
 
-CRASH_PLUGIN = r'''
-""" A BlueSky plugin for tests: CRASH kills the process, HANG never returns. """
-import os
-import time
-
-from bluesky import stack
-
-
-def init_plugin():
-    return {'plugin_name': 'TESTFAULTS', 'plugin_type': 'sim'}
-
-
-@stack.command(name='CRASH')
-def crash():
-    os._exit(3)
-
-
-@stack.command(name='HANG')
-def hang():
-    while True:
-        time.sleep(1)
-'''
-
-
 def crash_and_hang_batch(tmp_path, monkeypatch):
     """The arguments of a one-worker run over a file that crashes its BlueSky, one that hangs it and a good
     one, with the hang guard short and a progress report every step (the row says where it stopped)."""
     workdir = tmp_path / "bluesky"
     (workdir / "plugins").mkdir(parents=True)
-    (workdir / "plugins" / "testfaults.py").write_text(CRASH_PLUGIN)
+    shutil.copy(TEST_PLUGINS / "testfaults.py", workdir / "plugins")
     scen = tmp_path / "scn"
     scen.mkdir()
     (scen / "a_crash.scn").write_text("00:00:05.00>CRASH\n")
@@ -657,37 +614,12 @@ def test_a_crashing_or_hanging_worker_is_a_failed_row_and_the_rest_go_on(tmp_pat
     assert rows["headon"]["status"] == "ok"
 
 
-SLOW_PLUGIN = r'''
-""" A BlueSky plugin for tests: SLOW makes every simulated second take 0.2 s of wall time. """
-import time
-
-from bluesky import core, stack
-
-slow = [False]
-
-
-def init_plugin():
-    return {'plugin_name': 'TESTSLOW', 'plugin_type': 'sim'}
-
-
-@core.timed_function(name='TESTSLOW', dt=1.0)
-def update():
-    if slow[0]:
-        time.sleep(0.2)
-
-
-@stack.command(name='SLOW')
-def slow_on():
-    slow[0] = True
-'''
-
-
 @pytest.mark.slow
 def test_a_slow_but_advancing_worker_is_not_hung(tmp_path, monkeypatch):
     # A large file can take minutes of wall time; what makes a worker hung is simulated time that stands still.
     workdir = tmp_path / "bluesky"
     (workdir / "plugins").mkdir(parents=True)
-    (workdir / "plugins" / "testslow.py").write_text(SLOW_PLUGIN)
+    shutil.copy(TEST_PLUGINS / "testslow.py", workdir / "plugins")
     scen = tmp_path / "scn"
     scen.mkdir()
     (scen / "slow.scn").write_text("00:00:00.00>SLOW\n" + "\n".join(flight("S1", 0, [(0, 0), (30, 0)])) + "\n")
