@@ -163,7 +163,8 @@ class EpisodeEngine:
         self.known = np.zeros(n_slots, dtype=bool)  # the slot holds a record (desired CAS, deadline once known)
         self.lnav_seen = np.zeros(n_slots, dtype=bool)
         self.counted = np.zeros(n_slots, dtype=bool)  # in its group's aircraft count of this episode
-        self._settled: np.ndarray | None = None  # the slots of the last second, while their records stand
+        # Recorded, counted, its deadline decided and LNAV seen on: nothing for `_records` to do (most seconds).
+        self._ready = np.zeros(n_slots, dtype=bool)
         self._empty = np.zeros(0, dtype=np.int64)
 
     @property
@@ -181,12 +182,13 @@ class EpisodeEngine:
         self.known = np.append(self.known, np.zeros(extra, dtype=bool))
         self.lnav_seen = np.append(self.lnav_seen, np.zeros(extra, dtype=bool))
         self.counted = np.append(self.counted, np.zeros(extra, dtype=bool))
+        self._ready = np.append(self._ready, np.zeros(extra, dtype=bool))
 
     # --- records ------------------------------------------------------------------------------------------
     def record(self, slots, desired_cas_mps, deadline_s=np.nan) -> None:
         """A fresh record for ``slots``: the desired CAS (m/s) and, when known, the deadline (sim s; NaN: from
         the route when first seen with one). LNAV has not been seen on yet."""
-        self._settled = None
+        self._ready[slots] = False
         self.desired_cas_mps[slots] = desired_cas_mps
         self.deadline_s[slots] = deadline_s
         self.known[slots] = True
@@ -194,12 +196,11 @@ class EpisodeEngine:
 
     def set_desired(self, slots, desired_cas_mps) -> None:
         """A new desired CAS (m/s) for recorded slots; the deadline stays."""
-        self._settled = None
         self.desired_cas_mps[slots] = desired_cas_mps
 
     def forget(self, slots) -> None:
         """Drop the records of ``slots`` (seen again, an aircraft starts a new one); the episode's counts stay."""
-        self._settled = None
+        self._ready[slots] = False
         self.known[slots] = False
         self.desired_cas_mps[slots] = np.nan
         self.deadline_s[slots] = np.nan
@@ -256,13 +257,9 @@ class EpisodeEngine:
             empty = self._empty
             return Second(empty.astype(np.int8), empty, np.zeros((0, 0), bool), np.zeros((0, 0), bool), False,
                           np.zeros(0, bool), np.zeros(0), np.zeros(0), np.zeros(0) if with_reward else None)
-        if self._settled is not slots:
+        if not self._ready[slots].all():
             self._records(sky, route_m)
         desired = self.desired_cas_mps[slots]
-        lnav_seen = self.lnav_seen[slots]
-        if not lnav_seen.all():
-            lnav_seen |= sky.lnav
-            self.lnav_seen[slots] = lnav_seen
 
         assert pairs is not None, "a sky with aircraft needs their geometry"
         deviation = sky.cas_mps - desired
@@ -288,7 +285,7 @@ class EpisodeEngine:
             now = sky.time_s if np.ndim(sky.time_s) == 0 else np.asarray(sky.time_s)[group]
             cause[now > self.deadline_s[slots]] = 3  # NaN (not known yet) is never passed
         if rules.remove_destination and not sky.lnav.all():
-            arrived = ~sky.lnav & lnav_seen
+            arrived = ~sky.lnav & self.lnav_seen[slots]
             if sky.n_wp is not None and sky.active_wp is not None:
                 arrived &= (sky.n_wp > 0) & (sky.active_wp >= sky.n_wp - 1)
             rows = np.flatnonzero(arrived)
@@ -305,7 +302,7 @@ class EpisodeEngine:
         return Second(cause, gone, los, nmac, any_los, in_nmac, desired, deviation, reward)
 
     def _records(self, sky: Sky, route_m) -> None:
-        """Records for the rows first seen, the aircraft count, and the deadlines that can now be known."""
+        """Records for the rows first seen, the aircraft count, the deadlines that can now be known, LNAV seen on."""
         slots = sky.slots
         known = self.known[slots]
         if not known.all():
@@ -329,6 +326,6 @@ class EpisodeEngine:
                                           self.desired_cas_mps[slots[rows]], sky.cas_mps[rows], sky.tas_mps[rows],
                                           self.rules.eta_buffer_s)
             self.deadline_s[slots[rows]] = deadline
-        # Settled: the next second with these very slots needs none of this, unless a record changes meanwhile.
-        still_unknown = np.isnan(self.deadline_s[slots])
-        self._settled = slots if not still_unknown.any() else None
+        lnav_seen = self.lnav_seen[slots] | sky.lnav
+        self.lnav_seen[slots] = lnav_seen
+        self._ready[slots] = lnav_seen & ~np.isnan(self.deadline_s[slots])

@@ -111,8 +111,8 @@ class EpisodeTracker:
             self._engine.forget(slot)
 
     def _rows(self, callsigns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """The engine slots of a snapshot's rows and their group (0); the same arrays while the callsigns stay
-        the same (most seconds), which tells the engine that nothing needs looking up."""
+        """The engine slots of a snapshot's rows and their group (0), looked up again only when the callsigns
+        change (in most seconds they do not)."""
         if callsigns != self._rows_key:
             n = len(callsigns)
             self._rows_slots = np.fromiter((self._slot_of(cs) for cs in callsigns), dtype=np.int64, count=n)
