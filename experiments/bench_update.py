@@ -12,6 +12,9 @@ of the transitions with 0-3 intruders) goes through `epochs` passes of 128-trans
   intruder list, packed tokens, `[CLS]`-only last layer, foreach Adam and clipping.
 - ppo_update --bucket: the same with `bucket_by_intruders=True` (different sampling semantics: shown for
   its cost only).
+- with `--num-minibatches N`, then: ppo_update with N minibatches an epoch (the trainer's `--num-minibatches`)
+  against `--minibatch`-transition minibatches, in `--rounds` alternating rounds of one epoch over the whole
+  rollout, wall and CPU time per transition; `--transitions 155000` is the paper's update.
 - with `--compile`, then: ppo_update with the encoder layers compiled (`policy.compile_encoder`, the trainer's
   `--compile`) against ppo_update as it is, in `--rounds` alternating rounds of one epoch over the first
   `--compile-transitions` transitions, after one compiling round each: the median of the rounds' ratios is
@@ -159,6 +162,8 @@ def main() -> None:
         help="the naive row runs on the first N transitions only (default 20000; its rate is what counts)",
     )
     parser.add_argument("--no-bucket", action="store_true", help="skip the bucket_by_intruders row")
+    parser.add_argument("--num-minibatches", type=int, default=0,
+                        help="also compare N minibatches an epoch against --minibatch transitions (alternating rounds)")
     parser.add_argument("--compile", action="store_true", help="also compare the compiled encoder (alternating rounds)")
     parser.add_argument("--rounds", type=int, default=15, help="--compile: alternating rounds (default 15)")
     parser.add_argument("--compile-transitions", type=int, default=4000,
@@ -236,6 +241,7 @@ def main() -> None:
         record(name, start, args.transitions)
 
     compared = compare_compiled(batch, pcfg, args) if args.compile else None
+    by_count = compare_minibatches(batch, pcfg, args) if args.num_minibatches else None
     base_rate = rows[0][3]
     header = (
         "update",
@@ -272,6 +278,15 @@ def main() -> None:
         f"Load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
         + (" (busy machine: numbers are inflated; with --threads 2 badly so)" if os.getloadavg()[0] > 1.5 else "")
     )
+    if by_count is not None:
+        wall_us, cpu_us = by_count
+        size = -(-args.transitions // args.num_minibatches)
+        print(f"\n{args.num_minibatches} minibatches an epoch ({size} transitions each) vs {args.minibatch}-transition "
+              f"minibatches, {args.rounds} alternating rounds of 1 epoch x {args.transitions} transitions, per "
+              f"transition and epoch: wall {np.median(wall_us[:, 1]):.0f} vs {np.median(wall_us[:, 0]):.0f} us, "
+              f"CPU {np.median(cpu_us[:, 1]):.0f} vs {np.median(cpu_us[:, 0]):.0f} us (medians); ratio "
+              f"{np.median(wall_us[:, 1] / wall_us[:, 0]):.3f} wall, {np.median(cpu_us[:, 1] / cpu_us[:, 0]):.3f} CPU "
+              "(medians of the rounds' ratios)")
     if compared is not None:
         eager, compiled = compared
         print(f"\ncompiled encoder vs as it is, {args.rounds} alternating rounds of 1 epoch x "
@@ -300,6 +315,30 @@ def compare_compiled(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[np.
             ppo_update(model, optimizer, sub, cfg, torch.Generator().manual_seed(r))
             rates[r, j] = n / (time.perf_counter() - start)
     return rates[:, 0], rates[:, 1]
+
+
+def compare_minibatches(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[np.ndarray, np.ndarray]:
+    """Microseconds of wall and CPU time per transition and epoch, (--minibatch transitions, --num-minibatches
+    an epoch) per round, in alternating rounds of one epoch over the whole rollout."""
+    cfgs = (PPOConfig(epochs=1, minibatch_size=args.minibatch),
+            PPOConfig(epochs=1, num_minibatches=args.num_minibatches))
+    warm = batch._replace(**{k: v[:2000] for k, v in batch._asdict().items()})
+    setups = []
+    for cfg in cfgs:
+        torch.manual_seed(args.seed)
+        model = make_policy(pcfg)
+        optimizer = make_optimizer(model, cfg)
+        ppo_update(model, optimizer, warm, PPOConfig(epochs=1, minibatch_size=args.minibatch), torch.Generator())
+        setups.append((model, optimizer, cfg))
+    n = batch.ownship.shape[0]
+    wall_us, cpu_us = np.zeros((args.rounds, 2)), np.zeros((args.rounds, 2))
+    for r in range(args.rounds):
+        for j, (model, optimizer, cfg) in enumerate(setups):
+            start, cpu = time.perf_counter(), time.process_time()
+            ppo_update(model, optimizer, batch, cfg, torch.Generator().manual_seed(r))
+            wall_us[r, j] = (time.perf_counter() - start) / n * 1e6
+            cpu_us[r, j] = (time.process_time() - cpu) / n * 1e6
+    return wall_us, cpu_us
 
 
 if __name__ == "__main__":
