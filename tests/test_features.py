@@ -1,11 +1,14 @@
 """The paper's features against hand-computed geometry, and their invariances."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from marl_sa.core.features import observe, observe_within
+from marl_sa.core.engine import EpisodeRules
+from marl_sa.core.features import Screen, observe, observe_within
 from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM, Intruder
 from marl_sa.core.units import R_NMAC_M, R_PZ_M
 
@@ -136,7 +139,7 @@ def test_no_aircraft_and_one_aircraft():
     np.testing.assert_array_equal(own, [[20.0, -5.0]])
     assert intruders.shape == (1, 0, INTRUDER_DIM)
     for n in (0, 1):
-        batch = observe_within(np.zeros((n, 2)), np.zeros((n, 2)), [0.0] * n, [0.0] * n, [0.0] * n, 1e5)
+        batch = observe_within(np.zeros((n, 2)), np.zeros((n, 2)), [0.0] * n, [0.0] * n, [0.0] * n, Screen(1e5))
         assert batch.ownship.shape == (n, OWNSHIP_DIM) and batch.intruders.shape == (n, 0, INTRUDER_DIM)
         assert batch.mask.shape == (n, 0) and batch.index.shape == (n, 0)
 
@@ -172,7 +175,7 @@ def _line_scene(n):
 
 def test_observe_within_range_mask_and_index():
     # Aircraft 0..4 on a line 1 km apart; within 1.5 km each sees only its neighbours.
-    batch = observe_within(*_line_scene(5), max_range_m=1500.0)
+    batch = observe_within(*_line_scene(5), Screen(1500.0))
     np.testing.assert_array_equal(batch.index, [[1, -1], [0, 2], [1, 3], [2, 4], [3, -1]])
     np.testing.assert_array_equal(batch.mask, batch.index >= 0)
     assert batch.intruders.dtype == np.float32 and batch.ownship.dtype == np.float32
@@ -183,27 +186,39 @@ def test_observe_within_range_mask_and_index():
 def test_observe_within_keeps_the_nearest_in_index_order():
     # From aircraft 2 (at 2 km) the others are 2, 1, 1, 2, 3 km away; the nearest three are 1, 3 and the
     # lower-index one of the two at 2 km (aircraft 0), listed in ascending index order.
-    batch = observe_within(*_line_scene(6), max_range_m=1e6, max_intruders=3)
+    batch = observe_within(*_line_scene(6), Screen(1e6, max_intruders=3))
     assert batch.index.shape == (6, 3)
     np.testing.assert_array_equal(batch.index[2], [0, 1, 3])
     np.testing.assert_array_equal(batch.index[0], [1, 2, 3])
     np.testing.assert_array_equal(batch.index[5], [2, 3, 4])
-    none = observe_within(*_line_scene(6), max_range_m=1e6, max_intruders=0)
+    none = observe_within(*_line_scene(6), Screen(1e6, max_intruders=0))
     assert none.intruders.shape == (6, 0, INTRUDER_DIM)
 
 
 def test_observe_within_vertical_filter():
     pos, vel, hdg, cas, des = _line_scene(3)
     alt_m = [0.0, 500.0, 100.0]
-    batch = observe_within(pos, vel, hdg, cas, des, 1e6, alt_m=alt_m, max_vertical_m=200.0)
+    batch = observe_within(pos, vel, hdg, cas, des, Screen(1e6, max_vertical_m=200.0), alt_m)
     np.testing.assert_array_equal(batch.index, [[2], [-1], [0]])
     # "Within" includes the boundary, horizontally and vertically.
-    edge = observe_within(pos, vel, hdg, cas, des, 1000.0, alt_m=alt_m, max_vertical_m=400.0)
+    edge = observe_within(pos, vel, hdg, cas, des, Screen(1000.0, max_vertical_m=400.0), alt_m)
     np.testing.assert_array_equal(edge.index, [[-1], [2], [1]])
     # alt_m alone does not filter.
-    assert observe_within(pos, vel, hdg, cas, des, 1e6, alt_m=alt_m).index.shape == (3, 2)
+    assert observe_within(pos, vel, hdg, cas, des, Screen(1e6), alt_m).index.shape == (3, 2)
     with pytest.raises(ValueError):
-        observe_within(pos, vel, hdg, cas, des, 1e6, max_vertical_m=200.0)
+        observe_within(pos, vel, hdg, cas, des, Screen(1e6, max_vertical_m=200.0))
+
+
+def test_screen_refuses_a_negative_intruder_cap():
+    with pytest.raises(ValueError, match="max_intruders"):
+        Screen(1e6, max_intruders=-1)
+
+
+def test_the_rules_screen_follows_the_rules():
+    rules = EpisodeRules(max_vertical_m=300.0)
+    assert rules.screen == Screen(rules.max_range_m, rules.reward.r_pz_m, rules.reward.r_nmac_m, 300.0)
+    assert rules.screen is rules.screen
+    assert replace(rules, max_range_m=1000.0).screen == replace(rules.screen, max_range_m=1000.0)
 
 
 # --- properties -----------------------------------------------------------------------------------------
@@ -242,7 +257,7 @@ def test_finite_for_arbitrary_traffic(scene):
     np.testing.assert_allclose(
         intruders[..., Intruder.SIN_BEARING] ** 2 + intruders[..., Intruder.COS_BEARING] ** 2, 1.0, atol=1e-9
     )
-    batch = observe_within(*scene, max_range_m=5e4, max_intruders=3)
+    batch = observe_within(*scene, Screen(5e4, max_intruders=3))
     assert all(np.all(np.isfinite(a)) for a in batch)
 
 
@@ -305,7 +320,7 @@ def test_observe_within_equals_observe_on_pairs_in_range(scene, max_range_m, max
         expected &= dz_m <= max_vertical_m
 
     own, intruders = observe(*scene)
-    batch = observe_within(*scene, max_range_m=max_range_m, alt_m=alt_m, max_vertical_m=max_vertical_m)
+    batch = observe_within(*scene, Screen(max_range_m, max_vertical_m=max_vertical_m), alt_m)
     np.testing.assert_array_equal(batch.ownship, own.astype(np.float32))
     assert batch.mask.shape[1] == (expected.sum(axis=1).max() if n else 0)
     for i in range(n):
@@ -324,8 +339,8 @@ def test_observe_within_equals_observe_on_pairs_in_range(scene, max_range_m, max
 def test_observe_within_keeps_the_nearest(scene, max_intruders):
     pos = scene[0]
     n = pos.shape[0]
-    full = observe_within(*scene, max_range_m=1e6)
-    kept = observe_within(*scene, max_range_m=1e6, max_intruders=max_intruders)
+    full = observe_within(*scene, Screen(1e6))
+    kept = observe_within(*scene, Screen(1e6, max_intruders=max_intruders))
     assert kept.mask.shape[1] == min(max_intruders, max(n - 1, 0))
     d_m = _pair_distances(pos)
     for i in range(n):

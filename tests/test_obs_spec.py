@@ -84,7 +84,7 @@ def test_the_features_fill_each_column_with_what_its_name_says():
               Intruder.COS_BEARING: 0.8, Intruder.LOS: 1.0, Intruder.V_RADIAL_MPS: rel_v @ e,
               Intruder.V_TANGENTIAL_MPS: rel_v @ np.array([-e[1], e[0]])}
     np.testing.assert_allclose(intruders[0, 0], [expect[c] for c in Intruder], rtol=0.0, atol=1e-9)
-    batch = features.observe_within(pos, vel, [0.0, 270.0], [30.0, 20.0], [35.0, 20.0], 1e5)
+    batch = features.observe_within(pos, vel, [0.0, 270.0], [30.0, 20.0], [35.0, 20.0], features.Screen(1e5))
     np.testing.assert_array_equal(batch.intruders, intruders.astype(np.float32))
 
 

@@ -61,14 +61,12 @@ def test_shared_geometry_gives_the_plain_results(scene):
     _assert_same(tuple(reward(pos, vel, cas, desired, 77.0, alt_m=alt, pairs=pairs)),
                  tuple(reward(pos, vel, cas, desired, 77.0, alt_m=alt)))
     alt_or_zero = np.zeros(len(cas)) if alt is None else alt
-    for max_range_m, max_vertical_m, max_intruders in ((1e9, None, None), (15000.0, None, None),
-                                                       (15000.0, 100.0, 3), (60.0 * NM_TO_M, None, 0)):
+    for screen in (features.Screen(1e9), features.Screen(15000.0),
+                   features.Screen(15000.0, max_vertical_m=100.0, max_intruders=3),
+                   features.Screen(60.0 * NM_TO_M, max_intruders=0)):
         _assert_same(
-            tuple(features.observe_within(pos, vel, heading, cas, desired, max_range_m, alt_m=alt_or_zero,
-                                          max_vertical_m=max_vertical_m, max_intruders=max_intruders,
-                                          pairs=pairs)),
-            tuple(features.observe_within(pos, vel, heading, cas, desired, max_range_m, alt_m=alt_or_zero,
-                                          max_vertical_m=max_vertical_m, max_intruders=max_intruders)),
+            tuple(features.observe_within(pos, vel, heading, cas, desired, screen, alt_or_zero, pairs=pairs)),
+            tuple(features.observe_within(pos, vel, heading, cas, desired, screen, alt_or_zero)),
         )
 
     shared, plain = metrics.EpisodeMetrics(), metrics.EpisodeMetrics()
@@ -117,9 +115,10 @@ def test_grouped_geometry_gives_each_group_its_own_results(seed, sizes, spread_m
     t_los = time_to_los_s(pos, vel, cfg.r_pz_m, alt, pairs=pairs)
     terms = reward(pos, vel, cas, desired, 77.0, alt_m=alt, pairs=pairs)
     alt_or_zero = np.zeros(len(cas)) if alt is None else alt
-    screens = ((1e9, None), (15000.0, None), (15000.0, 100.0))
-    observed = [features.observe_pairs(pairs, heading, features.ownship_columns(cas, cas - desired), r,
-                                       cfg.r_pz_m, cfg.r_nmac_m, alt_or_zero, v) for r, v in screens]
+    screens = [features.Screen(r, cfg.r_pz_m, cfg.r_nmac_m, v) for r, v in ((1e9, None), (15000.0, None),
+                                                                            (15000.0, 100.0))]
+    observed = [features.observe_pairs(pairs, heading, features.ownship_columns(cas, cas - desired), screen,
+                                       alt_or_zero) for screen in screens]
     for g, (p, v, a, h, c, d) in enumerate(parts):
         rows, n = slice(starts[g], starts[g + 1]), sizes[g]
         own = metrics.pairwise(p, v, a)
@@ -129,9 +128,8 @@ def test_grouped_geometry_gives_each_group_its_own_results(seed, sizes, spread_m
             _assert_same(np.ascontiguousarray(grouped[rows, :n]), square)
         assert not los[rows, n:].any() and not nmac[rows, n:].any() and np.isinf(t_los[rows, n:]).all()
         _assert_same(tuple(x[rows] for x in terms), tuple(reward(p, v, c, d, 77.0, alt_m=a)))
-        for (r, vert), obs in zip(screens, observed, strict=True):
-            alone = features.observe_within(p, v, h, c, d, r, alt_m=np.zeros(n) if a is None else a,
-                                            max_vertical_m=vert)
+        for screen, obs in zip(screens, observed, strict=True):
+            alone = features.observe_within(p, v, h, c, d, screen, np.zeros(n) if a is None else a)
             k = alone.mask.shape[1]
             _assert_same(obs.ownship[rows], alone.ownship)
             _assert_same(np.ascontiguousarray(obs.intruders[rows, :k]), alone.intruders)
@@ -178,7 +176,7 @@ def test_pairs_of_other_traffic_are_refused():
     with pytest.raises(ValueError, match="pairs"):
         reward(pos, vel, cas, desired, 77.0, pairs=other)
     with pytest.raises(ValueError, match="pairs"):
-        features.observe_within(pos, vel, heading, cas, desired, 1e9, pairs=other)
+        features.observe_within(pos, vel, heading, cas, desired, features.Screen(1e9), pairs=other)
     with pytest.raises(ValueError, match="velocities"):
         reward(pos, vel, cas, desired, 77.0, pairs=metrics.pairwise(pos))
 
@@ -220,8 +218,8 @@ def test_controller_ticks_match_the_plain_calls(seed, n, max_vertical_m):
         assert tick.rewards == dict(zip(callsigns, terms.reward.tolist(), strict=True))
         stay = np.array([cs not in tick.removed for cs in callsigns], dtype=bool)
         obs = features.observe_within(snap.pos_m[stay], snap.vel_mps[stay], snap.heading_deg[stay],
-                                      snap.cas_mps[stay], want[stay], ctl.cfg.max_range_m, alt_m=alt[stay],
-                                      max_vertical_m=max_vertical_m)
+                                      snap.cas_mps[stay], want[stay],
+                                      features.Screen(ctl.cfg.max_range_m, max_vertical_m=max_vertical_m), alt[stay])
         _assert_same((tick.ownship, tick.intruders, tick.mask), (obs.ownship, obs.intruders, obs.mask))
         _assert_same(tick.desired_cas_mps, want[stay])
 

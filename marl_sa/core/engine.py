@@ -17,13 +17,14 @@ geometry, and gets back each row's removal cause, its separation events and, in 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
-from marl_sa.core import airspace, metrics
+from marl_sa.core import airspace, features, metrics
 from marl_sa.core.reward import RewardConfig, reward_of
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M
 
@@ -66,6 +67,12 @@ class EpisodeRules:
     # it. Its own removal cause, "stopped_in_los"; off except in case (c).
     remove_stopped_in_los: bool = False
     reward: RewardConfig = field(default_factory=RewardConfig)
+
+    # Built on first use and kept: the rules are frozen, and a change of rules is a new object.
+    @functools.cached_property
+    def screen(self) -> features.Screen:
+        """The features' screen under these rules: max_range_m, max_vertical_m, and the reward's zone radii."""
+        return features.Screen(self.max_range_m, self.reward.r_pz_m, self.reward.r_nmac_m, self.max_vertical_m)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "reward"}

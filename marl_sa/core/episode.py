@@ -182,8 +182,7 @@ class EpisodeTracker:
         if with_features:
             own, intr, mask, _ = features.observe_pairs(
                 pairs, snap.heading_deg[keep], features.ownship_columns(snap.cas_mps[keep], second.deviation_mps[keep]),
-                cfg.max_range_m, cfg.reward.r_pz_m, cfg.reward.r_nmac_m, alt_m=snap.alt_m[keep],
-                max_vertical_m=cfg.max_vertical_m,
+                cfg.screen, alt_m=snap.alt_m[keep],
             )
         else:  # metrics only (no advisories): skip the pairwise features
             m = len(callsigns)

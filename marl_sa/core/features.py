@@ -17,6 +17,7 @@ One implementation of the pair geometry (`_pair_features`) serves both `observe`
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
@@ -226,46 +227,58 @@ def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return out
 
 
+@dataclass(frozen=True)
+class Screen:
+    """Which intruders an ownship observes, and the zone radii its distance columns are measured from.
+
+    An intruder j counts for ownship i when their horizontal distance is at most max_range_m and, with
+    max_vertical_m, their altitude difference is at most max_vertical_m; with max_intruders, only the nearest
+    max_intruders of those (horizontally; ties to the lower index) are kept. r_pz_m and r_nmac_m are the
+    protected zone and NMAC radii of the d - r_pz and d - r_nmac columns. The episode's is its rules'
+    (`marl_sa.core.engine.EpisodeRules.screen`)."""
+
+    max_range_m: float
+    r_pz_m: float = R_PZ_M
+    r_nmac_m: float = R_NMAC_M
+    max_vertical_m: float | None = None  # None: any altitude difference
+    max_intruders: int | None = None  # None: every intruder within the limits
+
+    def __post_init__(self) -> None:
+        if self.max_intruders is not None and self.max_intruders < 0:
+            raise ValueError(f"max_intruders must be >= 0, got {self.max_intruders}")
+
+
 def observe_within(
     pos_m,
     vel_mps,
     heading_deg,
     cas_mps,
     desired_cas_mps,
-    max_range_m: float,
-    r_pz_m: float = R_PZ_M,
-    r_nmac_m: float = R_NMAC_M,
+    screen: Screen,
     alt_m=None,
-    max_vertical_m: float | None = None,
-    max_intruders: int | None = None,
     *,
     pairs: PairGeometry | None = None,
 ) -> IntruderBatch:
-    """The paper's features against the nearby intruders only, as a padded batch for large traffic.
+    """The paper's features against the intruders that ``screen`` lets through only, as a padded batch for
+    large traffic.
 
-    Inputs as `observe`, plus max_range_m (m): an intruder j counts for ownship i when their horizontal
-    distance is at most max_range_m and, if alt_m (N,) m and max_vertical_m (m) are both given, their
-    altitude difference is at most max_vertical_m. With max_intruders, only the nearest max_intruders
-    (horizontally; ties to the lower index) are kept. pairs: `metrics.pairwise(pos_m, vel_mps, ...)` of
-    the same arrays, to reuse its distances, or None.
+    Inputs as `observe`, plus alt_m (N,) m, needed when the screen has a max_vertical_m. pairs:
+    `metrics.pairwise(pos_m, vel_mps, ...)` of the same arrays, to reuse its distances, or None.
 
     Returns IntruderBatch(ownship (N, OWNSHIP_DIM) float32, intruders (N, K, INTRUDER_DIM) float32, mask (N, K) bool,
     index (N, K) int64) with K the largest intruder count over the ownships (0 when none). Each row holds
     its real intruders first, in ascending index order, then padding (zeros, mask False, index -1).
-    Values equal `observe`'s for the same pair, cast to float32.
+    Values equal `observe`'s (with the screen's radii) for the same pair, cast to float32.
     """
     pos, vel, heading, cas, desired = _validated(pos_m, vel_mps, heading_deg, cas_mps, desired_cas_mps)
     n = pos.shape[0]
-    if max_intruders is not None and max_intruders < 0:
-        raise ValueError(f"max_intruders must be >= 0, got {max_intruders}")
-    if max_vertical_m is not None and alt_m is None:
+    if screen.max_vertical_m is not None and alt_m is None:
         raise ValueError("max_vertical_m needs alt_m")
     if pairs is not None and (pairs.n != n or pairs.dv2_m2ps2 is None):
         raise ValueError(f"pairs must be metrics.pairwise of these {n} positions and velocities")
 
     if pairs is not None:
-        return observe_pairs(pairs, heading, _ownship_features(cas, desired, np.float32), max_range_m, r_pz_m,
-                             r_nmac_m, alt_m, max_vertical_m, max_intruders)
+        return observe_pairs(pairs, heading, _ownship_features(cas, desired, np.float32), screen, alt_m)
     # The screen is the only O(N^2) work, so it runs on squared distances (no square root) and in place
     # (fewer N x N temporaries): the budget is 875 aircraft well under 50 ms.
     d2_m2 = np.subtract.outer(pos[:, 0], pos[:, 0])
@@ -273,8 +286,9 @@ def observe_within(
     dy_m = np.subtract.outer(pos[:, 1], pos[:, 1])
     np.multiply(dy_m, dy_m, out=dy_m)
     d2_m2 += dy_m
-    candidates, pair_flat, rows, cols = _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, None)
-    values = _features_of_pairs(pos, vel, heading, rows, cols, r_pz_m, r_nmac_m, np.float32)  # (INTRUDER_DIM, M)
+    candidates, pair_flat, rows, cols = _screen(d2_m2, n, screen, alt_m, None)
+    # The screened pairs' intruder columns, (INTRUDER_DIM, M).
+    values = _features_of_pairs(pos, vel, heading, rows, cols, screen.r_pz_m, screen.r_nmac_m, np.float32)
     return _padded(_ownship_features(cas, desired, np.float32), values, candidates, pair_flat, rows, cols, n)
 
 
@@ -282,31 +296,29 @@ def observe_pairs(
     pairs: PairGeometry,
     heading_deg: np.ndarray,
     ownship: np.ndarray,
-    max_range_m: float,
-    r_pz_m: float = R_PZ_M,
-    r_nmac_m: float = R_NMAC_M,
+    screen: Screen,
     alt_m=None,
-    max_vertical_m: float | None = None,
-    max_intruders: int | None = None,
 ) -> IntruderBatch:
     """`observe_within` for a caller that holds the snapshot's geometry (`metrics.pairwise`, with
     velocities), the headings (N,) as float64 compass deg and the ownship columns (N, OWNSHIP_DIM) float32 (the
     episode tracker, which computes cas - desired once for reward, metrics and features). The same values,
     without re-checking the inputs."""
     n = pairs.n
-    candidates, pair_flat, rows, cols = _screen(pairs.d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders,
-                                                pairs)
+    candidates, pair_flat, rows, cols = _screen(pairs.d2_m2, n, screen, alt_m, pairs)
     # The pairs' own entries: the same subtractions and square root, so the same bits.
     rel = pairs.rel.reshape(pairs.rel.shape[0], -1).take(pair_flat, axis=1)
     cos_sin = _cos_sin_heading(heading_deg).take(rows, axis=1)
-    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), cos_sin, r_pz_m, r_nmac_m, np.float32)
+    values = _pair_features(rel, pairs.d_m.reshape(-1).take(pair_flat), cos_sin, screen.r_pz_m, screen.r_nmac_m,
+                            np.float32)
     return _padded(ownship, values, candidates, pair_flat, rows, cols, n)
 
 
-def _screen(d2_m2, n, max_range_m, alt_m, max_vertical_m, max_intruders, pairs):
-    """(candidates (N, N) bool or None for all pairs, flat index, row, column) of the pairs to observe; with a
-    grouped ``pairs`` (`metrics.pairwise_groups`), candidates are (N, C) and the column is the intruder's row."""
-    range2_m2 = max_range_m * max_range_m
+def _screen(d2_m2, n, screen: Screen, alt_m, pairs):
+    """(candidates (N, N) bool or None for all pairs, flat index, row, column) of the pairs ``screen`` lets
+    through; with a grouped ``pairs`` (`metrics.pairwise_groups`), candidates are (N, C) and the column is the
+    intruder's row."""
+    max_vertical_m, max_intruders = screen.max_vertical_m, screen.max_intruders
+    range2_m2 = screen.max_range_m * screen.max_range_m
     grouped = pairs is not None and pairs.cols is not None
     if (n > 1 and not grouped and max_vertical_m is None and (max_intruders is None or max_intruders >= n - 1)
             and d2_m2.max() <= range2_m2):

@@ -915,7 +915,6 @@ class FastVectorEnv:
             flat = np.flatnonzero(self._active.ravel())
         else:
             flat = (envs[:, None] * self.n_slots + np.arange(self.n_slots))[self._active[envs]]
-        ccfg = self.config.rules
         if self._geometry is not None and np.array_equal(self._geometry[0], flat):
             pairs = self._geometry[1]
         else:  # environments that started an episode since the last tick of them all: their positions now
@@ -923,10 +922,8 @@ class FastVectorEnv:
             pairs = metrics.pairwise_groups(self._pos[flat], vel[flat], self._alt.ravel()[flat], flat // self.n_slots)
         cas, desired = self._cas.ravel()[flat], self._engine.desired_cas_mps[flat]
         hdg = self._view_hdg if self.plugin_replay else self._hdg.ravel()
-        obs = features.observe_pairs(
-            pairs, hdg[flat], features.ownship_columns(cas, cas - desired), ccfg.max_range_m,
-            ccfg.reward.r_pz_m, ccfg.reward.r_nmac_m, alt_m=self._alt.ravel()[flat], max_vertical_m=ccfg.max_vertical_m,
-        )
+        obs = features.observe_pairs(pairs, hdg[flat], features.ownship_columns(cas, cas - desired),
+                                     self.config.rules.screen, alt_m=self._alt.ravel()[flat])
         return flat, obs.ownship, obs.intruders, obs.mask
 
 
