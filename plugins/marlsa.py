@@ -36,8 +36,7 @@ class Marlsa(core.Entity):
 
     def __init__(self):
         super().__init__()
-        if sim._bs is None:  # inside a BlueSky that marl_sa did not start (GUI, headless node)
-            sim.attach()
+        sim.attach()  # the BlueSky marl_sa started, or the one this node runs (GUI, headless node)
         self.host = Host(echo=_echo)
         with self.settrafarrays():
             # The last advisory per aircraft, for other plugins and the GUI's variable explorer;

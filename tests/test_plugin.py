@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from marl_sa.adapter import sim
 from marl_sa.core.snapshot import Snapshot
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M
 from marl_sa.deploy import advisor
@@ -316,6 +317,16 @@ def _group_gone(pgid: int, within_s: float) -> bool:
             return True
         time.sleep(0.1)
     return False
+
+
+def test_attach_keeps_the_bluesky_this_process_started(monkeypatch):
+    """The plugin attaches in every BlueSky; where marl_sa started it, that one stays, and it is not marked
+    shared (a held Simulation keeps its guard)."""
+    started = object()
+    monkeypatch.setattr(sim, "_bs", started)
+    monkeypatch.setattr(sim, "_shared", False)
+    assert sim.attach() is started
+    assert sim._shared is False
 
 
 def test_arguments_are_split_as_bluesky_splits_them():

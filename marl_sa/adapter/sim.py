@@ -175,8 +175,11 @@ def init(workdir: str | os.PathLike | None = None, *, verbose: bool = False, plu
 
 
 def attach():
-    """Use the BlueSky this process already runs (the plugin inside a GUI or headless node)."""
+    """Use the BlueSky this process runs: the one `init` started or `attach` joined before, else the one
+    already running here (the plugin inside a GUI or headless node), which is then shared."""
     global _bs, _shared
+    if _bs is not None:
+        return _bs
     import bluesky as bs
 
     _bs, _shared = bs, True
