@@ -115,7 +115,7 @@ def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpo
 @pytest.mark.slow
 @pytest.mark.parametrize("folder", ["open_choices/heldout-greedy", "open_choices/heldout-sampled",
                                     "open_choices/heldout-paper-scale", "open_choices/round3-signed",
-                                    "recipe/sampled-200"])
+                                    "open_choices/round4", "open_choices/late", "recipe/sampled-200"])
 def test_the_committed_ab_scores_come_out_of_the_committed_code_and_policies(folder, capsys):
     # One row of each policy column and weight seed of the A/B scores that open_choices.md cites as evidence.
     code = verify.main([str(REPO / "experiments" / "results" / folder), "--rows", "1"])
