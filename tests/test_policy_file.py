@@ -3,8 +3,6 @@ shapes is the network's."""
 
 import itertools
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -14,7 +12,7 @@ from marl_sa.rl.checkpoint import CheckpointError, checkpoint_paths, load_policy
 from marl_sa.rl.policy import KINDS, PolicyConfig, make_policy
 from marl_sa.rl.ppo import PPOConfig, make_optimizer
 
-from .conftest import REPO
+from .conftest import REPO, run_script
 
 SMALL = {"d_model": 32, "ffn": 64, "heads": 4, "attn_hidden": 48}
 
@@ -129,6 +127,5 @@ def test_the_layout_of_the_tensors_is_checked_as_safetensors_does(tmp_path):
 
 
 def test_the_module_needs_no_torch():
-    code = "import sys, marl_sa.rl.policy_file, marl_sa.evaluation.cli; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert out.stdout.strip() == "False", out.stderr
+    args = {"modules": ["marl_sa.rl.policy_file", "marl_sa.evaluation.cli"], "watch": ["torch"]}
+    assert run_script("loaded_modules", cwd=REPO, args=args, timeout_s=60)["main"]["loaded"] == []

@@ -28,7 +28,7 @@ from marl_sa.envs.types import EnvConfig, WorkerError
 from marl_sa.evaluation import cli as E
 from marl_sa.evaluation import results as RESULTS
 
-from .conftest import REPO
+from .conftest import REPO, run_script
 from .test_evaluate import SCENARIOS, cli_args, crash_and_hang_batch, flight
 from .test_procs import alive
 
@@ -126,12 +126,9 @@ def quiet_evaluate(args) -> tuple[int, str]:
 
 
 def test_the_library_imports_no_ray():
-    code = ("import sys\n"
-            "import marl_sa.evaluation.cli, marl_sa.rl.train, marl_sa.evaluation.ray, marl_sa.envs.ray\n"
-            "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    modules = ["marl_sa.evaluation.cli", "marl_sa.rl.train", "marl_sa.evaluation.ray", "marl_sa.envs.ray"]
+    result = run_script("loaded_modules", cwd=REPO, args={"modules": modules, "watch": ["ray"]}, timeout_s=120)
+    assert result["main"]["loaded"] == []
 
 
 # ------------------------------------------------------------------------------------------- evaluation
