@@ -308,13 +308,22 @@ def compare_compiled(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[np.
         optimizer = make_optimizer(model, cfg)
         ppo_update(model, optimizer, sub, cfg, torch.Generator())  # compiles (and warms up) before timing
         setups.append((model, optimizer))
-    rates = np.zeros((args.rounds, 2))
-    for r in range(args.rounds):
-        for j, (model, optimizer) in enumerate(setups):
-            start = time.perf_counter()
-            ppo_update(model, optimizer, sub, cfg, torch.Generator().manual_seed(r))
-            rates[r, j] = n / (time.perf_counter() - start)
+    wall_s, _ = alternating_rounds([(model, optimizer, cfg) for model, optimizer in setups], sub, args.rounds)
+    rates = n / wall_s
     return rates[:, 0], rates[:, 1]
+
+
+def alternating_rounds(setups, batch: RolloutBatch, rounds: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and CPU seconds of one `ppo_update` over ``batch`` per round and setup (model, optimizer, PPOConfig),
+    (rounds, len(setups)) each: the setups take turns in every round, so a shared machine's drifting load
+    falls on each alike."""
+    wall_s, cpu_s = np.zeros((rounds, len(setups))), np.zeros((rounds, len(setups)))
+    for r in range(rounds):
+        for j, (model, optimizer, cfg) in enumerate(setups):
+            start, cpu = time.perf_counter(), time.process_time()
+            ppo_update(model, optimizer, batch, cfg, torch.Generator().manual_seed(r))
+            wall_s[r, j], cpu_s[r, j] = time.perf_counter() - start, time.process_time() - cpu
+    return wall_s, cpu_s
 
 
 def compare_minibatches(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[np.ndarray, np.ndarray]:
@@ -330,15 +339,9 @@ def compare_minibatches(batch: RolloutBatch, pcfg: PolicyConfig, args) -> tuple[
         optimizer = make_optimizer(model, cfg)
         ppo_update(model, optimizer, warm, PPOConfig(epochs=1, minibatch_size=args.minibatch), torch.Generator())
         setups.append((model, optimizer, cfg))
+    wall_s, cpu_s = alternating_rounds(setups, batch, args.rounds)
     n = batch.ownship.shape[0]
-    wall_us, cpu_us = np.zeros((args.rounds, 2)), np.zeros((args.rounds, 2))
-    for r in range(args.rounds):
-        for j, (model, optimizer, cfg) in enumerate(setups):
-            start, cpu = time.perf_counter(), time.process_time()
-            ppo_update(model, optimizer, batch, cfg, torch.Generator().manual_seed(r))
-            wall_us[r, j] = (time.perf_counter() - start) / n * 1e6
-            cpu_us[r, j] = (time.process_time() - cpu) / n * 1e6
-    return wall_us, cpu_us
+    return wall_s / n * 1e6, cpu_s / n * 1e6
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ DECREASE, HOLD, INCREASE = 0, 1, 2
 # Why an aircraft leaves, in precedence: one that meets several rules in a second leaves for the first.
 # A row's cause code is 1 + its index here (0: it stays).
 REMOVAL_CAUSES = ("nmac", "destination", "eta", "stopped_in_los")
+_NMAC, _DESTINATION, _ETA, _STOPPED_IN_LOS = range(1, len(REMOVAL_CAUSES) + 1)
 
 # A new aircraft is not put within this distance of one already there (an aircraft hovering at the entry):
 # the plans' own spacing keeps nominal traffic at least this far apart, so only stopped traffic delays a spawn.
@@ -138,6 +139,10 @@ class Sky(NamedTuple):
     # its last waypoint.
     n_wp: np.ndarray | None = None
     active_wp: np.ndarray | None = None
+
+    def clock_s(self, rows=slice(None)):
+        """The sim time of ``rows``: one clock for all, or each row's group's."""
+        return self.time_s if np.ndim(self.time_s) == 0 else np.asarray(self.time_s)[self.group[rows]]
 
 
 class Second(NamedTuple):
@@ -287,10 +292,9 @@ class EpisodeEngine:
 
         cause = np.zeros(n, np.int8)  # written in reverse precedence, so that the first cause wins
         if rules.remove_stopped_in_los and any_los:
-            cause[(partners > 0) & (sky.cas_mps <= rules.step_mps)] = 4
+            cause[(partners > 0) & (sky.cas_mps <= rules.step_mps)] = _STOPPED_IN_LOS
         if rules.remove_eta:
-            now = sky.time_s if np.ndim(sky.time_s) == 0 else np.asarray(sky.time_s)[group]
-            cause[now > self.deadline_s[slots]] = 3  # NaN (not known yet) is never passed
+            cause[sky.clock_s() > self.deadline_s[slots]] = _ETA  # NaN (not known yet) is never passed
         if rules.remove_destination and not sky.lnav.all():
             arrived = ~sky.lnav & self.lnav_seen[slots]
             if sky.n_wp is not None and sky.active_wp is not None:
@@ -298,9 +302,9 @@ class EpisodeEngine:
             rows = np.flatnonzero(arrived)
             if rows.size and to_end_m is not None:
                 rows = rows[np.asarray(to_end_m(rows)) <= rules.arrival_radius_m]
-            cause[rows] = 2
+            cause[rows] = _DESTINATION
         if rules.remove_nmac:
-            cause[in_nmac] = 1
+            cause[in_nmac] = _NMAC
         gone = np.flatnonzero(cause)
         if gone.size:
             for r in gone.tolist():
@@ -328,8 +332,7 @@ class EpisodeEngine:
             if route_m is None:
                 deadline = np.inf  # no way to measure a route: only NMAC and the episode limit remove it
             else:
-                now = sky.time_s if np.ndim(sky.time_s) == 0 else np.asarray(sky.time_s)[sky.group[rows]]
-                deadline = eta_deadline_s(now, np.asarray(route_m(rows), dtype=np.float64),
+                deadline = eta_deadline_s(sky.clock_s(rows), np.asarray(route_m(rows), dtype=np.float64),
                                           self.desired_cas_mps[slots[rows]], sky.cas_mps[rows], sky.tas_mps[rows],
                                           self.rules.eta_buffer_s)
             self.deadline_s[slots[rows]] = deadline
