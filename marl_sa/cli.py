@@ -4,7 +4,7 @@
     marl-sa evaluate --policy none mvp --cases a        # python -m marl_sa.evaluate
     marl-sa scenarios --case a --episodes 50 --out DIR  # python -m marl_sa.scenarios
     marl-sa plots curves RUN... --out curves.png        # python -m marl_sa.plots
-    marl-sa verify experiments/results                  # python -m marl_sa.verify
+    marl-sa verify experiments/results/recipe           # python -m marl_sa.verify
     marl-sa bluesky-workdir DIR                         # python -m marl_sa.adapter.sim --prepare-workdir DIR
     marl-sa demo                                        # python -m marl_sa.demo
 """

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -112,10 +113,44 @@ def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpo
     assert code == verify.EXIT_OK, out
 
 
+VERIFIED_FOLDERS = ("open_choices/heldout-greedy", "open_choices/heldout-sampled", "open_choices/heldout-paper-scale",
+                    "open_choices/round3-signed", "open_choices/round4", "open_choices/late", "recipe/sampled-200")
+
+
+def _committed_tables() -> list[Path]:
+    listed = subprocess.run(["git", "ls-files", "experiments/results"], cwd=REPO, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout: the committed files cannot be listed")
+    return [REPO / f for f in listed.stdout.split() if f.endswith("/episodes.csv")]
+
+
+def _committed_files() -> set[str]:
+    listed = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True)
+    return set(listed.stdout.split())
+
+
+def test_every_committed_results_row_names_a_baseline_or_a_committed_policy_file():
+    # A row is regenerable only from files in the repository: its policy must be none, mvp or a committed
+    # checkpoint named relative to the checkout (a local runs/ file is gone on the next machine).
+    tables = _committed_tables()
+    assert tables, "no committed episodes.csv found"
+    committed = _committed_files()
+    wrong = {}
+    for table in tables:
+        specs = {r["policy_spec"] for r in RESULTS.read_rows(table)}
+        bad = sorted(s for s in specs if s not in RESULTS.BASELINES and s not in committed)
+        if bad:
+            wrong[str(table.relative_to(REPO))] = bad[:3]
+    assert not wrong, f"rows naming files that are not committed: {wrong}"
+
+
+def test_every_committed_results_table_is_verified_by_a_slow_test():
+    folders = {str(t.parent.relative_to(REPO / "experiments" / "results")) for t in _committed_tables()}
+    assert folders == set(VERIFIED_FOLDERS) | {"recipe"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("folder", ["open_choices/heldout-greedy", "open_choices/heldout-sampled",
-                                    "open_choices/heldout-paper-scale", "open_choices/round3-signed",
-                                    "open_choices/round4", "open_choices/late", "recipe/sampled-200"])
+@pytest.mark.parametrize("folder", VERIFIED_FOLDERS)
 def test_the_committed_ab_scores_come_out_of_the_committed_code_and_policies(folder, capsys):
     # One row of each policy column and weight seed of the A/B scores that open_choices.md cites as evidence.
     code = verify.main([str(REPO / "experiments" / "results" / folder), "--rows", "1"])

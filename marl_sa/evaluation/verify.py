@@ -1,6 +1,6 @@
 """Re-fly rows of an evaluation folder and check that the current code and files give them again, exactly.
 
-    python -m marl_sa.verify experiments/results [--rows 2] [--seed 0] [--policy TAG...]
+    python -m marl_sa.verify experiments/results/recipe [--rows 2] [--seed 0] [--policy TAG...]
 
 A committed results table is only worth its numbers if they come out of the committed code, checkpoints and
 scenario files. This command takes ``--rows`` ok rows per policy column (and weight seed) of DIR/episodes.csv,
