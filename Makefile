@@ -20,8 +20,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m marl_sa.demo
 
+# One pytest worker per core; a test file stays on one worker, so its module fixtures are built once.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The tests that need no BlueSky (marked nobluesky by tests/conftest.py), with BlueSky made unimportable here and in
 # every subprocess: one that reaches it fails instead of starting it.
