@@ -96,3 +96,30 @@ def test_a_killed_worker_loses_only_its_own_episodes_and_a_bad_policy_says_why()
     rows, lost = _parallel([_flight(plans, [60.0] * 2, policy=str(REPO / "no-such-checkpoint"))], 2)
     assert not rows and sorted(lost) == [(0, 0), (0, 1)]
     assert all("failed:" in why and "no-such-checkpoint" in why for why in lost.values()), lost
+
+
+def test_flying_in_this_process_acts_on_one_torch_thread_and_gives_the_count_back(monkeypatch):
+    # On a loaded machine two torch threads wait for each other at every op, and an in-process flight (one
+    # worker, verify) ran many times slower than on one thread; the caller's thread count comes back after.
+    import torch
+
+    from marl_sa.rl import policy as P
+
+    seen = []
+    real = P.policy_actions
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(P, "policy_actions", spy)
+    monkeypatch.delenv("MARL_SA_TORCH_THREADS", raising=False)
+    model = load_policy(POLICY)[0].eval()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        fly(model, [airspace.plan_episode("b", 5, 0)], case="b", stop_in_los=False, limit_s=lambda p: 60.0)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import inspect
 import math
-import os
 import re
 from collections.abc import Callable
 from dataclasses import replace
@@ -104,24 +103,10 @@ class MvpAdvisor(Advisor):
         return None
 
 
-def _torch_threads() -> int:
-    """Torch threads for advising: 1 unless ``MARL_SA_TORCH_THREADS`` says otherwise.
-
-    One advisory cycle is a small batch once a simulated second, and BlueSky nodes and evaluation workers
-    run side by side: on a loaded machine two threads wait for each other and a cycle takes several times
-    longer than on one (docs/performance.md).
-    """
-    value = os.environ.get("MARL_SA_TORCH_THREADS", "1")
-    try:
-        return max(1, int(value))
-    except ValueError:
-        return 1
-
-
 class NetworkAdvisor(Advisor):
     """A trained policy (a checkpoint written by ``python -m marl_sa.train``), greedy by default.
 
-    Loading one sets torch's thread count for this process (see ``_torch_threads``): in a BlueSky node
+    Loading one sets torch's thread count for this process (`policy.advising_threads`): in a BlueSky node
     the process is BlueSky's, and the network is the only torch user in it.
     """
 
@@ -129,7 +114,9 @@ class NetworkAdvisor(Advisor):
                  threads: int | None = None):
         import torch
 
-        torch.set_num_threads(threads or _torch_threads())
+        from marl_sa.rl.policy import advising_threads
+
+        torch.set_num_threads(threads or advising_threads())
         self.model = model.eval()
         self.name = name
         self.cfg = cfg

@@ -14,6 +14,7 @@ unknown), the ``mvp`` baseline (BlueSky's own resolution), and any plan fastsim 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -58,9 +59,9 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     called as each episode ends. ``device`` (one of ``policy.DEVICES``) is where the batched forward pass
     runs; ``model`` is moved there. Raises ValueError for "cuda" where torch sees no GPU."""
     from marl_sa.core.episode import EpisodeRules
-    from marl_sa.envs.fastsim import NO_ADVISORY, FastVectorEnv
+    from marl_sa.envs.fastsim import FastVectorEnv
     from marl_sa.envs.types import EnvConfig
-    from marl_sa.rl.policy import policy_actions, policy_probabilities, resolve_device
+    from marl_sa.rl.policy import advising_threads, resolve_device, torch_threads
 
     if sample_seeds is not None and len(sample_seeds) != len(plans):
         raise ValueError(f"sample_seeds: one per plan ({len(plans)}), got {len(sample_seeds)}")
@@ -73,6 +74,22 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     generators: dict[int, np.random.Generator] = {}
     rows: dict[int, dict] = {}
     t0 = time.perf_counter()
+    threads = torch_threads(advising_threads()) if target.type == "cpu" else contextlib.nullcontext()
+    with threads:
+        _fly_queue(env, model, sample_seeds, generators, rows, progress)
+    env.close()
+    wall_s = (time.perf_counter() - t0) / max(1, len(plans))
+    for r in rows.values():
+        r["wall_s"] = wall_s  # the run's wall time per episode: they are flown together
+    return [rows[k] for k in range(len(plans))]
+
+
+def _fly_queue(env, model, sample_seeds: Sequence[int] | None, generators: dict[int, np.random.Generator],
+               rows: dict[int, dict], progress: Callable[[int, dict], None] | None) -> None:
+    """`fly`'s loop: act on every aircraft each second until the env's plan queue is done, a row per episode."""
+    from marl_sa.envs.fastsim import NO_ADVISORY
+    from marl_sa.rl.policy import policy_actions, policy_probabilities
+
     batch = env.reset()
     while not env.queue_done:
         if model is None:
@@ -89,11 +106,6 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
             if progress is not None:
                 progress(ep["queue_index"], ep)
         batch = out.batch
-    env.close()
-    wall_s = (time.perf_counter() - t0) / max(1, len(plans))
-    for r in rows.values():
-        r["wall_s"] = wall_s  # the run's wall time per episode: they are flown together
-    return [rows[k] for k in range(len(plans))]
 
 
 def draw_actions(probs: np.ndarray, episode_of_row: np.ndarray, seeds: Sequence[int],
@@ -132,10 +144,11 @@ def fly_parallel(flights: Sequence[Flight], n_workers: int, on_row: Callable[[in
                  on_lost: Callable[[int, int, str], None], envs_at_once: int = ENVS_AT_ONCE,
                  poll_s: float = 1.0) -> None:
     """The flights' episodes on ``n_workers`` worker processes, each flying every n-th plan of each flight
-    (one torch thread each: the processes are the parallelism). ``on_row(flight, k, metrics)`` is called in
-    this process as each episode ends, plan k of flight ``flight``; ``on_lost(flight, k, why)`` for each
-    episode of a worker that died or failed before finishing it, while the other workers go on. A worker dies
-    with this process (`procs.die_with_parent`). Rows equal `fly`'s for the same plans, greedy or sampled."""
+    (at `policy.advising_threads`, one torch thread by default: the processes are the parallelism).
+    ``on_row(flight, k, metrics)`` is called in this process as each episode ends, plan k of flight
+    ``flight``; ``on_lost(flight, k, why)`` for each episode of a worker that died or failed before finishing
+    it, while the other workers go on. A worker dies with this process (`procs.die_with_parent`). Rows equal
+    `fly`'s for the same plans, greedy or sampled."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
@@ -206,11 +219,8 @@ def _fly_worker(conn, parent_pid: int, flights: Sequence[Flight], share: list[tu
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     try:
-        import torch
-
         from marl_sa.rl.checkpoint import load_policy
 
-        torch.set_num_threads(1)
         for f, ks in share:
             flight = flights[f]
             model = None if flight.policy is None else load_policy(flight.policy)[0].eval()

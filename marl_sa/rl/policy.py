@@ -25,7 +25,10 @@ pass as they are.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -502,6 +505,32 @@ def _feature_tensors(model: ActorCritic, ownship_np, intruders_np, mask_np) -> t
     return (torch.as_tensor(np.asarray(ownship_np, dtype=np.float32), device=device),
             torch.as_tensor(np.asarray(intruders_np, dtype=np.float32), device=device),
             torch.as_tensor(np.asarray(mask_np, dtype=bool), device=device))
+
+
+def advising_threads() -> int:
+    """Torch threads for acting (the plugin's advisories, the fast evaluation's batched forward pass): 1 unless
+    ``MARL_SA_TORCH_THREADS`` says otherwise.
+
+    Acting is a small batch once a simulated second, and BlueSky nodes, evaluation workers and training runs
+    share the cores: on a loaded machine two threads wait for each other at every op's barrier, and a cycle
+    takes many times longer than on one (docs/performance.md). Parallelism comes from processes instead.
+    """
+    value = os.environ.get("MARL_SA_TORCH_THREADS", "1")
+    try:
+        return max(1, int(value))
+    except ValueError:
+        return 1
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Torch's intra-op thread count set to ``n`` inside the block, and back to what it was after it."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def resolve_device(name: str) -> torch.device:
