@@ -111,6 +111,24 @@ def test_a_resumed_run_logs_its_hyperparameters_at_the_env_seconds_it_resumes_fr
     assert sorted(e.step for e in events.Scalars("losses/value_loss")) == [16, 32]
 
 
+def test_a_resume_hides_what_an_earlier_part_logged_beyond_the_checkpoint(tmp_path):
+    # A part killed after logging past its last committed update: the resumed part logs that update again,
+    # and TensorBoard shows it once.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from torch.utils.tensorboard import SummaryWriter
+
+    out = tmp_path / "run"
+    _tiny(out)
+    stray = SummaryWriter(str(out / "tb"))
+    stray.add_scalar("losses/value_loss", 1e9, 32)
+    stray.close()
+    _tiny(out, "--resume", "--updates", "2")
+    events = EventAccumulator(str(out / "tb"))
+    events.Reload()
+    logged = [(e.step, e.value) for e in events.Scalars("losses/value_loss")]
+    assert sorted(step for step, _ in logged) == [16, 32] and 1e9 not in [v for _, v in logged]
+
+
 def test_the_hyperparameter_table_keeps_a_bar_in_a_value_in_its_cell():
     table = train.hyperparameters_markdown({"out": "runs/a|b", "ppo": {"lr": 0.1}}, torch.device("cpu"))
     assert table.splitlines()[2:] == [r"|out|runs/a\|b|", "|ppo.lr|0.1|", "|device (resolved)|cpu|"]

@@ -652,7 +652,9 @@ def train(args: Args) -> Path:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    writer = SummaryWriter(str(out / "tb"))
+    # A resumed part hides whatever an earlier part logged after its last committed update (TensorBoard's purge
+    # step), so an update that the checkpoint does not hold never shows twice.
+    writer = SummaryWriter(str(out / "tb"), purge_step=start * args.envs * args.horizon + 1 if start else None)
     # At the env-seconds this part of the run starts from: a resumed run records what it resumed with.
     writer.add_text("hyperparameters", hyperparameters_markdown(run_config, device), start * args.envs * args.horizon)
     writer.flush()
