@@ -118,24 +118,23 @@ VERIFIED_FOLDERS = ("open_choices/heldout-greedy", "open_choices/heldout-sampled
                     "shipped")
 
 
-def _committed_tables() -> list[Path]:
-    listed = subprocess.run(["git", "ls-files", "experiments/results"], cwd=REPO, capture_output=True, text=True)
+def _committed_files() -> set[str]:
+    listed = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True)
     if listed.returncode != 0:
         pytest.skip("not a git checkout: the committed files cannot be listed")
-    return [REPO / f for f in listed.stdout.split() if f.endswith("/episodes.csv")]
-
-
-def _committed_files() -> set[str]:
-    listed = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True)
     return set(listed.stdout.split())
+
+
+def _committed_tables(committed: set[str]) -> list[Path]:
+    return sorted(REPO / f for f in committed if f.startswith("experiments/results/") and f.endswith("/episodes.csv"))
 
 
 def test_every_committed_results_row_names_a_baseline_or_a_committed_policy_file():
     # A row is regenerable only from files in the repository: its policy must be none, mvp or a committed
     # checkpoint named relative to the checkout (a local runs/ file is gone on the next machine).
-    tables = _committed_tables()
-    assert tables, "no committed episodes.csv found"
     committed = _committed_files()
+    tables = _committed_tables(committed)
+    assert tables, "no committed episodes.csv found"
     wrong = {}
     for table in tables:
         specs = {r["policy_spec"] for r in RESULTS.read_rows(table)}
@@ -146,7 +145,8 @@ def test_every_committed_results_row_names_a_baseline_or_a_committed_policy_file
 
 
 def test_every_committed_results_table_is_verified_by_a_slow_test():
-    folders = {str(t.parent.relative_to(REPO / "experiments" / "results")) for t in _committed_tables()}
+    results = REPO / "experiments" / "results"
+    folders = {str(t.parent.relative_to(results)) for t in _committed_tables(_committed_files())}
     assert folders == set(VERIFIED_FOLDERS) | {"recipe"}
 
 

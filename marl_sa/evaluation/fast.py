@@ -59,9 +59,9 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     called as each episode ends. ``device`` (one of ``policy.DEVICES``) is where the batched forward pass
     runs; ``model`` is moved there. Raises ValueError for "cuda" where torch sees no GPU."""
     from marl_sa.core.episode import EpisodeRules
-    from marl_sa.envs.fastsim import FastVectorEnv
+    from marl_sa.envs.fastsim import NO_ADVISORY, FastVectorEnv
     from marl_sa.envs.types import EnvConfig
-    from marl_sa.rl.policy import advising_threads, resolve_device, torch_threads
+    from marl_sa.rl.policy import advising_threads, policy_actions, policy_probabilities, resolve_device, torch_threads
 
     if sample_seeds is not None and len(sample_seeds) != len(plans):
         raise ValueError(f"sample_seeds: one per plan ({len(plans)}), got {len(sample_seeds)}")
@@ -76,36 +76,27 @@ def fly(model, plans: Sequence[airspace.EpisodePlan], *, case: str, stop_in_los:
     t0 = time.perf_counter()
     threads = torch_threads(advising_threads()) if target.type == "cpu" else contextlib.nullcontext()
     with threads:
-        _fly_queue(env, model, sample_seeds, generators, rows, progress)
+        batch = env.reset()
+        while not env.queue_done:
+            if model is None:
+                actions = np.full(len(batch.callsigns), NO_ADVISORY, dtype=np.int64)
+            elif sample_seeds is None:
+                actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask)
+            else:
+                probs = policy_probabilities(model, batch.ownship, batch.intruders, batch.mask)
+                actions = draw_actions(probs, env.queue_indices[batch.env_index], sample_seeds, generators)
+            out = env.step(actions)
+            for ep in out.episodes:
+                rows[ep["queue_index"]] = ep
+                generators.pop(ep["queue_index"], None)
+                if progress is not None:
+                    progress(ep["queue_index"], ep)
+            batch = out.batch
     env.close()
     wall_s = (time.perf_counter() - t0) / max(1, len(plans))
     for r in rows.values():
         r["wall_s"] = wall_s  # the run's wall time per episode: they are flown together
     return [rows[k] for k in range(len(plans))]
-
-
-def _fly_queue(env, model, sample_seeds: Sequence[int] | None, generators: dict[int, np.random.Generator],
-               rows: dict[int, dict], progress: Callable[[int, dict], None] | None) -> None:
-    """`fly`'s loop: act on every aircraft each second until the env's plan queue is done, a row per episode."""
-    from marl_sa.envs.fastsim import NO_ADVISORY
-    from marl_sa.rl.policy import policy_actions, policy_probabilities
-
-    batch = env.reset()
-    while not env.queue_done:
-        if model is None:
-            actions = np.full(len(batch.callsigns), NO_ADVISORY, dtype=np.int64)
-        elif sample_seeds is None:
-            actions = policy_actions(model, batch.ownship, batch.intruders, batch.mask)
-        else:
-            probs = policy_probabilities(model, batch.ownship, batch.intruders, batch.mask)
-            actions = draw_actions(probs, env.queue_indices[batch.env_index], sample_seeds, generators)
-        out = env.step(actions)
-        for ep in out.episodes:
-            rows[ep["queue_index"]] = ep
-            generators.pop(ep["queue_index"], None)
-            if progress is not None:
-                progress(ep["queue_index"], ep)
-        batch = out.batch
 
 
 def draw_actions(probs: np.ndarray, episode_of_row: np.ndarray, seeds: Sequence[int],
