@@ -514,6 +514,43 @@ def test_every_shipped_config_is_a_valid_config_file():
     assert recipe.ppo.num_minibatches == 128
 
 
+def test_every_run_config_of_reproduce_trains_the_recipe():
+    """The per-run configs (architecture x seed, and the signed variants) differ from the recipe only in
+    policy, layers, seed and the one documented departure: `experiments/reproduce.py` trains the recipe."""
+    from marl_sa.rl.train import parse_args
+
+    configs = REPO / "experiments" / "configs"
+    recipe = parse_args(["--config", str(configs / "recipe.json")])
+    runs = sorted(configs.rglob("*-s[0-9].json"))
+    assert len(runs) == 15
+    for path in runs:
+        args = parse_args(["--config", str(path)])
+        assert args.ppo == recipe.ppo, path
+        assert (args.updates, args.envs, args.horizon, args.backend) == (200, 8, 4096, "fast"), path
+        assert args.seed == int(path.stem[-1]), path
+        assert args.signed_speed_deviation == (path.parent.name == "variants"), path
+        assert (args.alpha_v, args.alpha_conflict, args.alpha_los, args.lookahead_s) == (
+            recipe.alpha_v, recipe.alpha_conflict, recipe.alpha_los, recipe.lookahead_s), path
+
+
+def test_reproduce_pools_the_seeds_of_a_configuration_into_one_column():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", REPO / "experiments" / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    out = Path("runs/r")
+    runs = [out / Path(p).stem for p in sorted((REPO / "experiments" / "configs").glob("*-s[0-9].json"))]
+    columns, seeds = reproduce.columns_of(runs)
+    assert seeds == ["0", "1", "2"]
+    assert columns == [f"{n}=runs/r/{n}-s{{seed}}/policy.safetensors"
+                       for n in ("attention", "transformer-1", "transformer-2", "transformer-3")]
+    # Seeds that differ between configurations, or a run without one: a column per run.
+    mixed = [out / "transformer-1-s0", out / "transformer-1-s1", out / "attention-s0"]
+    assert reproduce.columns_of(mixed) == ([f"{r.name}={r}/policy.safetensors" for r in mixed], [])
+    assert reproduce.columns_of([out / "mine"]) == (["mine=runs/r/mine/policy.safetensors"], [])
+
+
 @pytest.mark.parametrize("config", sorted((REPO / "checkpoints").glob("*/config.json")), ids=lambda p: p.parent.name)
 def test_every_shipped_checkpoints_config_json_is_a_config(config, tmp_path):
     from marl_sa.rl.train import parse_args
