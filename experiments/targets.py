@@ -2,12 +2,15 @@
 
     python experiments/targets.py experiments/results/recipe --policy transformer-1
     python experiments/targets.py runs/eval --policy transformer-1 --actions sampled
+    python experiments/targets.py experiments/results/recipe --policy transformer-1 \
+        --runs checkpoints/transformer-1-s0 checkpoints/transformer-1-s1 checkpoints/transformer-1-s2
 
 For every case in DIR/episodes.csv (ok rows of ``--policy`` with ``--actions``; a baseline's rows have none):
 episodes, weight seeds, and per seed and over the seeds (the mean of the seeds' means, as the paper's table
 averages its seeds) NMACs per episode, speed adherence, LoS seconds, the share of aircraft removed at their
-ETA + 20 min and the share of aircraft-seconds hovering, each against its target. The paper's lambda-return
-target is a training number: `plots curves` and the runs' metrics.csv show it.
+ETA + 20 min and the share of aircraft-seconds hovering, each against its target. ``--runs`` adds the
+training target: each run's lambda-return at its last update, as it is and as the paper's curves draw it
+(EMA 0.05 over the updates, `plots curves`), and the seeds' mean against the paper's range at update 200.
 """
 
 from __future__ import annotations
@@ -18,10 +21,25 @@ from pathlib import Path
 
 import pandas as pd
 
+from marl_sa.plots import EMA_ALPHA, ema, read_curves
+from marl_sa.usage import UsageError
+
 # column, label, target, whether larger is better
 TARGETS = (("nmacs", "NMACs / episode", 0.01, False), ("speed_adherence", "speed adherence", 0.70, True),
            ("los_time_s", "LoS (s)", 700.0, False), ("eta_share", "ETA removals / aircraft", 0.05, False),
            ("hover_share", "hover share", None, False))
+# The paper's lambda-return at update 200 (fig:training-metrics, the 1-layer transformer's seeds).
+LAMBDA_RETURN_RANGE = (75.0, 83.0)
+
+
+def lambda_returns(runs: list[Path]) -> list[tuple[str, int, float, float]]:
+    """(run, its last update, lambda-return there, its EMA there) for each run folder."""
+    out = []
+    for run in runs:
+        curves = read_curves(run)
+        out.append((run.name, int(curves["update"][-1]), float(curves["lambda_return"][-1]),
+                    float(ema(curves["lambda_return"], EMA_ALPHA)[-1])))
+    return out
 
 
 def table(rows: pd.DataFrame) -> pd.DataFrame:
@@ -41,6 +59,8 @@ def main(argv=None) -> int:
     p.add_argument("folder", type=Path)
     p.add_argument("--policy", required=True)
     p.add_argument("--actions", default="greedy", choices=("greedy", "sampled"))
+    p.add_argument("--runs", nargs="*", type=Path, default=[], metavar="RUN",
+                   help="training run folders (their metrics.csv) of the policy's seeds")
     args = p.parse_args(argv)
     csv_path = args.folder / "episodes.csv"
     if not csv_path.is_file():
@@ -65,6 +85,19 @@ def main(argv=None) -> int:
         print(f"| {case} | {seed} | {int(r['episodes'])} | " + " | ".join(cells) + " |")
     print("targets: " + ", ".join(f"{label} {'>=' if larger else '<='} {target:g}"
                                   for _, label, target, larger in TARGETS if target is not None))
+    if args.runs:
+        try:
+            returns = lambda_returns(args.runs)
+        except UsageError as err:
+            p.error(str(err))
+        low, high = LAMBDA_RETURN_RANGE
+        print(f"\n| run | last update | lambda-return | EMA {EMA_ALPHA:g} |\n| --- | ---: | ---: | ---: |")
+        for name, update, value, smooth in returns:
+            print(f"| {name} | {update} | {value:.1f} | {smooth:.1f} |")
+        mean = sum(r[3] for r in returns) / len(returns)
+        met = "met" if low <= mean <= high and all(r[1] == 200 for r in returns) else "not met"
+        print(f"| mean of {len(returns)} | | {sum(r[2] for r in returns) / len(returns):.1f} | {mean:.1f} ({met}) |")
+        print(f"target: the seeds' EMA lambda-return at update 200 within the paper's {low:g}-{high:g}")
     return 0
 
 

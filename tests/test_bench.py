@@ -94,3 +94,30 @@ def test_targets_reads_each_seed_and_the_mean_of_the_seeds(tmp_path):
     res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "none"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "| a | - | 1 | 1.000" in res.stdout, res.stdout + res.stderr
+
+
+def test_targets_reads_each_runs_lambda_return_at_its_last_update(tmp_path):
+    (tmp_path / "episodes.csv").write_text(
+        "policy,weights_seed,case,aircraft,nmacs,los_time_s,speed_adherence,hover_share,removed_eta,actions,status\n"
+        "tf,0,a,10,0,100,0.8,0.0,0,greedy,ok\n")
+    runs = []
+    for name, value in (("tf-s0", 80.0), ("tf-s1", 76.0)):
+        run = tmp_path / name
+        run.mkdir()
+        # A constant curve: its EMA is the constant, whatever the smoothing.
+        (run / "metrics.csv").write_text("update,lambda_return,entropy\n"
+                                         + "".join(f"{u},{value},0.7\n" for u in range(1, 201)))
+        runs.append(str(run))
+    res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "tf", "--runs", *runs],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "| tf-s0 | 200 | 80.0 | 80.0 |" in res.stdout and "| tf-s1 | 200 | 76.0 | 76.0 |" in res.stdout
+    assert "| mean of 2 | | 78.0 | 78.0 (met) |" in res.stdout
+    # Short of update 200, or outside the paper's range: not met.
+    (tmp_path / "tf-s1" / "metrics.csv").write_text("update,lambda_return,entropy\n1,60,0.7\n")
+    res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "tf", "--runs", *runs],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "| mean of 2 | | 70.0 | 70.0 (not met) |" in res.stdout, res.stdout + res.stderr
+    bad = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "tf", "--runs",
+                          str(tmp_path / "nothing")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no metrics.csv" in bad.stderr
