@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     csv_path = args.folder / "episodes.csv"
     if not csv_path.is_file():
         p.error(f"{csv_path} does not exist: give an evaluation folder")
-    rows = pd.read_csv(csv_path, dtype={"weights_seed": str}, keep_default_na=False, na_values=[""])
+    rows = pd.read_csv(csv_path, dtype={"weights_seed": str, "actions": str}, keep_default_na=False, na_values=[""])
     # A baseline's rows have no actions column value: it chooses no advisories.
     actions = rows["actions"].fillna("")
     rows = rows[(rows["policy"] == args.policy) & (rows["status"] == "ok") & actions.isin([args.actions, ""])]
