@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import argparse
 import glob
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 REDUCED = {"updates": 60, "envs": 8, "horizon": 1024}
+SEEDED_RUN = re.compile(r"(.*)-s(\d+)")
 
 
 def run(*args: str) -> None:
@@ -38,8 +40,9 @@ def columns_of(runs: list[Path]) -> tuple[list[str], list[str]]:
     column of its own."""
     groups: dict[str, list[str]] = {}
     for r in runs:
-        name, sep, seed = r.name.rpartition("-s")
-        groups.setdefault(name if sep and seed.isdigit() else r.name, []).append(seed if sep and seed.isdigit() else "")
+        seeded = SEEDED_RUN.fullmatch(r.name)
+        name, seed = (seeded[1], seeded[2]) if seeded else (r.name, "")
+        groups.setdefault(name, []).append(seed)
     seed_sets = {tuple(sorted(v)) for v in groups.values()}
     if len(seed_sets) == 1 and "" not in next(iter(seed_sets)):
         seeds = list(next(iter(seed_sets)))
