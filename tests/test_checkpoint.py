@@ -39,7 +39,7 @@ def test_policy_round_trip_gives_identical_outputs(tmp_path, kind):
     cfg = PolicyConfig(kind=kind, layers=2, **SMALL)
     model = make_policy(cfg)
     save_policy(tmp_path / "run" / "policy", model, cfg, extra={"update": 7, "note": "x"})
-    for name in ("policy", "policy.safetensors", "policy.json"):
+    for name in ("policy", "policy.safetensors", "policy.json", "."):  # ".": the run's folder
         loaded, cfg2, extra = load_policy(tmp_path / "run" / name)
         assert cfg2 == cfg and extra == {"update": 7, "note": "x"}
         a, b = model(*inputs()), loaded(*inputs())
