@@ -557,3 +557,49 @@ def test_every_shipped_checkpoints_config_json_is_a_config(config, tmp_path):
 
     args = parse_args(["--config", str(config), "--out", str(tmp_path / "run")])
     assert not args.resume and args.policy == json.loads(config.read_text())["policy"]
+
+
+def test_a_run_moved_as_its_checkpoint_alone_resumes_with_every_row(tmp_path):
+    """A run moves between machines as checkpoint_last.safetensors alone (`experiments/in-progress/`): in an
+    empty folder it resumes, and writes config.json and metrics.csv anew from what the checkpoint carries."""
+    first = tmp_path / "first"
+    res = _train(first, "--updates", "1", "--backend", "fast", "--seed", "4", "--value-norm", "true")
+    assert res.returncode == 0, res.stderr[-3000:]
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "checkpoint_last.safetensors").write_bytes((first / "checkpoint_last.safetensors").read_bytes())
+    res = subprocess.run([sys.executable, "-m", "marl_sa.train", "--out", str(moved), "--resume", "--updates", "2",
+                          "--threads", "1"], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = _rows(moved / "metrics.csv")
+    assert [int(r["update"]) for r in rows] == [1, 2]
+    assert rows[0] == _rows(first / "metrics.csv")[0]
+    started, resumed = (json.loads((d / "config.json").read_text()) for d in (first, moved))
+    assert {k: v for k, v in resumed.items() if k not in ("resume", "updates", "out")} == {
+        k: v for k, v in started.items() if k not in ("resume", "updates", "out")}
+
+
+PARKED = sorted((REPO / "experiments" / "in-progress").glob("*/checkpoint_last.safetensors"))
+
+
+@pytest.mark.parametrize("ckpt", PARKED, ids=lambda p: p.parent.name)
+def test_every_parked_run_is_its_configs_run_and_loads_into_this_marl_sa(ckpt):
+    """An unfinished run committed under experiments/in-progress/NAME is the run of experiments/configs/**/NAME.json,
+    and this marl-sa can resume it: its arguments parse and its weights, Adam state and RNG load."""
+    from marl_sa.rl.checkpoint import load_training_state, read_training_log
+    from marl_sa.rl.policy import make_policy
+    from marl_sa.rl.ppo import make_optimizer
+    from marl_sa.rl.train import RUN_DEFINING, parse_args
+
+    (config,) = (REPO / "experiments" / "configs").rglob(f"{ckpt.parent.name}.json")
+    args = parse_args(["--out", str(ckpt.parent), "--resume"])
+    wanted = parse_args(["--config", str(config)])
+    for name in (*RUN_DEFINING, "updates"):
+        assert getattr(args, name) == getattr(wanted, name), name
+    model = make_policy(args.policy_cfg())
+    _, extra = load_training_state(ckpt.with_suffix(""), model, make_optimizer(model, args.ppo),
+                                   {"minibatch": torch.Generator()})
+    assert 1 <= int(extra["update"]) < args.updates
+    assert args.ppo.value_norm == ("value_norm" in extra)
+    log = read_training_log(ckpt.with_suffix(""))
+    assert log is not None and len(log) == 1 + int(extra["update"])  # the header and a row per update
