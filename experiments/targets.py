@@ -7,8 +7,9 @@
 
 For every case in DIR/episodes.csv (ok rows of ``--policy`` with ``--actions``; a baseline's rows have none):
 episodes, weight seeds, and per seed and over the seeds (the mean of the seeds' means, as the paper's table
-averages its seeds) NMACs per episode, speed adherence, LoS seconds, the share of aircraft removed at their
-ETA + 20 min and the share of aircraft-seconds hovering, each against its target. ``--runs`` adds the
+averages its seeds) NMACs per episode, speed adherence, LoS seconds, the share of an episode's aircraft
+removed at their ETA + 20 min and the share of its aircraft-seconds hovering (each averaged over episodes,
+like the other metrics), each against its target. ``--runs`` adds the
 training target: each run's lambda-return at its last update, as it is and as the paper's curves draw it
 (EMA 0.05 over the updates, `plots curves`), and the seeds' mean against the paper's range at update 200.
 """
@@ -24,11 +25,13 @@ import pandas as pd
 from marl_sa.plots import EMA_ALPHA, ema, read_curves
 from marl_sa.usage import UsageError
 
-# column, label, target, whether larger is better
-TARGETS = (("nmacs", "NMACs / episode", 0.01, False), ("speed_adherence", "speed adherence", 0.70, True),
-           ("los_time_s", "LoS (s)", 700.0, False), ("eta_share", "ETA removals / aircraft", 0.05, False),
-           ("hover_share", "hover share", None, False))
-# The paper's lambda-return at update 200 (fig:training-metrics, the 1-layer transformer's seeds).
+# column, label, target, how a value meets it (issue 17's targets)
+TARGETS = (("nmacs", "NMACs / episode", 0.01, "<="), ("speed_adherence", "speed adherence", 0.70, ">="),
+           ("los_time_s", "LoS (s)", 700.0, "<="), ("eta_share", "ETA removals / aircraft", 0.05, "<"),
+           ("hover_share", "hover share", None, ""))
+MEETS = {"<=": lambda v, t: v <= t, ">=": lambda v, t: v >= t, "<": lambda v, t: v < t}
+# The paper's lambda-returns at update 200 (fig:training-metrics): 75-83 across its 1-, 2- and 3-layer
+# encoders, 83.1 for the 1-layer one; issue 17's target is the range.
 LAMBDA_RETURN_RANGE = (75.0, 83.0)
 
 
@@ -78,13 +81,12 @@ def main(argv=None) -> int:
     print("| --- | --- | ---: | " + " | ".join("---:" for _ in TARGETS) + " |")
     for (case, seed), r in t.iterrows():
         cells = []
-        for column, _, target, larger in TARGETS:
+        for column, _, target, op in TARGETS:
             met = "" if target is None or seed != "mean" else (
-                " (met)" if (r[column] >= target if larger else r[column] <= target) else " (not met)")
+                " (met)" if MEETS[op](r[column], target) else " (not met)")
             cells.append(f"{r[column]:.0f}{met}" if column == "los_time_s" else f"{r[column]:.3f}{met}")
         print(f"| {case} | {seed} | {int(r['episodes'])} | " + " | ".join(cells) + " |")
-    print("targets: " + ", ".join(f"{label} {'>=' if larger else '<='} {target:g}"
-                                  for _, label, target, larger in TARGETS if target is not None))
+    print("targets: " + ", ".join(f"{label} {op} {target:g}" for _, label, target, op in TARGETS if target is not None))
     if args.runs:
         try:
             returns = lambda_returns(args.runs)
@@ -97,7 +99,8 @@ def main(argv=None) -> int:
         mean = sum(r[3] for r in returns) / len(returns)
         met = "met" if low <= mean <= high and all(r[1] == 200 for r in returns) else "not met"
         print(f"| mean of {len(returns)} | | {sum(r[2] for r in returns) / len(returns):.1f} | {mean:.1f} ({met}) |")
-        print(f"target: the seeds' EMA lambda-return at update 200 within the paper's {low:g}-{high:g}")
+        print(f"target: the seeds' EMA lambda-return at update 200 within the paper's {low:g}-{high:g} (its 1-, 2- "
+              "and 3-layer encoders; 83.1 for the 1-layer one)")
     return 0
 
 

@@ -94,6 +94,14 @@ def test_targets_reads_each_seed_and_the_mean_of_the_seeds(tmp_path):
     res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "none"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "| a | - | 1 | 1.000" in res.stdout, res.stdout + res.stderr
+    # ETA removals: each episode's share of its aircraft, averaged over episodes; the target is < 0.05, so 0.05
+    # itself is not met.
+    rows = ["tf,0,a,10,0,0,0.8,0.0,1,greedy,ok", "tf,0,a,30,0,0,0.8,0.0,0,greedy,ok"]
+    (tmp_path / "episodes.csv").write_text("\n".join([header, *rows]) + "\n")
+    res = subprocess.run([sys.executable, "experiments/targets.py", str(tmp_path), "--policy", "tf"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "| a | mean | 2 | 0.000 (met) | 0.800 (met) | 0 (met) | 0.050 (not met) | 0.000 |" in res.stdout, res.stdout
 
 
 def test_targets_reads_each_runs_lambda_return_at_its_last_update(tmp_path):

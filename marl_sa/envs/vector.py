@@ -139,8 +139,8 @@ class VectorEnv:
 
     ``in_process``: environment 0 runs in this process instead of a worker, stepped while the workers step
     theirs: one process fewer, which pays where the workers would fill the cores (2 environments on 2 cores:
-    measured 1.34x the steps/s of 2 workers, ``python -m marl_sa.bench env``; 1.08x with the policy in the
-    loop, experiments/bench_polling.py). Its price: this process's BlueSky then belongs to the vector env
+    more steps/s than 2 workers, with and without the policy in the loop: ``python -m marl_sa.bench env``,
+    experiments/bench_polling.py, docs/performance.md). Its price: this process's BlueSky then belongs to the vector env
     until close() (no SeparationEnv may be made in it meanwhile, and none may have been made in it before),
     and environment 0 has no step timeout (a hang in it is a hang of this process). The batches are the
     same either way.

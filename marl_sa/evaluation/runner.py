@@ -143,8 +143,8 @@ def worker_main(conn, workdir: str, log_path: str, plugins: tuple[str, ...] = ()
         die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     # The workers are the parallelism: a policy's torch threads beyond one only fight BlueSky and each
-    # other for the cores (measured: a 1-layer network's tick took 5 to 10 times longer with 2 threads
-    # than with 1 on a 2-core machine with two workers busy). Set before anything imports torch.
+    # other for the cores, and make a tick slower, not faster (docs/performance.md, "Figures that code
+    # comments state"). Set before anything imports torch.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     log = open(log_path, "a", buffering=1)  # noqa: SIM115 - the process's stdout/stderr until it exits
