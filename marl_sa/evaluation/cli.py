@@ -89,7 +89,7 @@ from marl_sa.evaluation.tables import (
     write_table,
 )
 from marl_sa.procs import clip
-from marl_sa.rl.policy_file import CheckpointError, check_policy
+from marl_sa.rl.policy_file import CheckpointError, check_policy, checkpoint_paths, run_policy
 from marl_sa.scenarios import MAX_EPISODES, write_set
 from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError, fail
 
@@ -110,7 +110,7 @@ def resolve_checkpoint(spec: str) -> Path:
     path = Path(spec).expanduser()
     candidates = [path]
     if path.is_dir():
-        candidates = [path / "policy.safetensors"]
+        candidates = [checkpoint_paths(run_policy(path))[0]]
     elif path.suffix not in (".safetensors", ".json"):
         candidates.append(path.with_name(path.name + ".safetensors"))
     for c in candidates:

@@ -48,6 +48,7 @@ from marl_sa.rl.policy_file import (
     data_region,
     format_of,
     read_checked,
+    run_policy,
     sha256,
     unreadable,
 )
@@ -69,8 +70,7 @@ def save_policy(
 def load_policy(path: str | os.PathLike) -> tuple[ActorCritic, PolicyConfig, dict]:
     """(model in eval mode, its config, the extra dict saved with it) of a policy checkpoint, or of a run's
     folder (its ``policy.*``, as ``evaluate --policy`` takes one). Raises CheckpointError."""
-    if Path(path).is_dir():
-        path = Path(path) / "policy"
+    path = run_policy(path)
     tensors, header, cfg = _read(path, POLICY_FORMAT)
     _check_fit(cfg, {k: tuple(v.shape) for k, v in tensors.items()}, f"the weights in {checkpoint_name(path)}")
     with torch.random.fork_rng(devices=[]):  # building the model must not move the caller's RNG

@@ -53,6 +53,12 @@ def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
     return base.with_name(base.name + ".safetensors"), base.with_name(base.name + ".json")
 
 
+def run_policy(path: str | os.PathLike) -> Path:
+    """The policy checkpoint a path names: a run's folder names the ``policy.*`` the trainer writes in it."""
+    path = Path(path)
+    return path / "policy" if path.is_dir() else path
+
+
 def checkpoint_name(path: str | os.PathLike) -> str:
     return str(checkpoint_paths(path)[0].with_suffix(""))
 
