@@ -38,6 +38,7 @@ from marl_sa.core import airspace, geo  # noqa: E402
 from marl_sa.core.metrics import separation_masks  # noqa: E402
 from marl_sa.core.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
+from marl_sa.rl.policy_file import run_name  # noqa: E402
 from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError  # noqa: E402
 
 EXIT_OK = 0  # and EXIT_USAGE (2), marl_sa.usage's
@@ -428,9 +429,7 @@ def configuration(run_dir: Path) -> tuple[str, str]:
                 if value != _ppo_defaults().get(name, value):
                     key, label = f"{key}+{name}={value}", f"{label}, {name} {value}"
             if cfg.get("init_from"):  # labelled by the run (or file) it started from, not by a local path
-                start = Path(str(cfg["init_from"]))
-                start_name = start.parent.name if start.stem in ("policy", "checkpoint_last") else start.stem
-                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {start_name}"
+                key, label = f"{key}<{cfg['init_from']}", f"{label}, from {run_name(str(cfg['init_from']))}"
             shape = (cfg.get("envs"), cfg.get("horizon"))
             if None not in shape and shape != PAPER_ROLLOUT:  # the same env-seconds cut another way still differ
                 key, label = f"{key}/{shape[0]}x{shape[1]}", f"{label}, {shape[0]} envs x {shape[1]} s"

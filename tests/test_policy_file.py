@@ -129,3 +129,17 @@ def test_the_layout_of_the_tensors_is_checked_as_safetensors_does(tmp_path):
 def test_the_module_needs_no_torch():
     args = {"modules": ["marl_sa.rl.policy_file", "marl_sa.evaluation.cli"], "watch": ["torch"]}
     assert run_script("loaded_modules", cwd=REPO, args=args, timeout_s=60)["main"]["loaded"] == []
+
+
+@pytest.mark.parametrize(
+    ("path", "name"),
+    [
+        ("runs/transformer-1-s0/policy.safetensors", "transformer-1-s0"),
+        ("runs/transformer-1-s0/policy", "transformer-1-s0"),
+        ("runs/transformer-1-s0/checkpoint_last.json", "transformer-1-s0"),
+        ("runs/transformer-1-s0/policy-u150.safetensors", "policy-u150"),
+        ("mine", "mine"),
+    ],
+)
+def test_a_runs_own_files_go_by_the_runs_name_and_any_other_file_by_its_own(path, name):
+    assert policy_file.run_name(path) == name

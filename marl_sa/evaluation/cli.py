@@ -89,7 +89,7 @@ from marl_sa.evaluation.tables import (
     write_table,
 )
 from marl_sa.procs import clip
-from marl_sa.rl.policy_file import CheckpointError, check_policy, checkpoint_paths, run_policy
+from marl_sa.rl.policy_file import CheckpointError, check_policy, checkpoint_paths, run_name, run_policy
 from marl_sa.scenarios import MAX_EPISODES, write_set
 from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError, fail
 
@@ -147,8 +147,7 @@ def resolve_policies(specs: Sequence[str], seeds: Sequence[str] = ()) -> list[Po
             continue
         path = resolve_checkpoint(spec)
         if not tag:
-            # runs/transformer-1-s0/policy.safetensors -> transformer-1-s0
-            tag = path.parent.name if path.stem in ("policy", "checkpoint_last") else path.stem
+            tag = run_name(path)
         out.append(Policy(_tag_safe(tag), str(path)))
     if seeds and not templated:
         raise UsageError("--seeds: no --policy path holds {seed} (for example checkpoints/transformer-1-s{seed})")

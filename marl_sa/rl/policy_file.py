@@ -22,6 +22,10 @@ from marl_sa.core.obs_spec import INTRUDER_DIM, OWNSHIP_DIM
 POLICY_FORMAT = "marl-sa-policy"
 STATE_FORMAT = "marl-sa-training-state"
 FORMAT_VERSION = 1
+# A training run's folder holds its policy as policy.safetensors / .json and its training state as
+# checkpoint_last.safetensors / .json (python -m marl_sa.train).
+RUN_POLICY_NAME = "policy"
+RUN_STATE_NAME = "checkpoint_last"
 TRAIN_HINT = "train one with `python -m marl_sa.train`, or use the `none` / `mvp` baselines instead"
 
 # A safetensors file: an 8-byte little-endian length, that many bytes of JSON (each tensor's dtype, shape and byte
@@ -56,7 +60,14 @@ def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
 def run_policy(path: str | os.PathLike) -> Path:
     """The policy checkpoint a path names: a run's folder names the ``policy.*`` the trainer writes in it."""
     path = Path(path)
-    return path / "policy" if path.is_dir() else path
+    return path / RUN_POLICY_NAME if path.is_dir() else path
+
+
+def run_name(path: str | os.PathLike) -> str:
+    """What a checkpoint is called: its run's folder name for a run's own policy or training state
+    (runs/transformer-1-s0/policy.safetensors -> transformer-1-s0), else the file's own name."""
+    stem = checkpoint_paths(path)[0].with_suffix("")
+    return stem.parent.name if stem.name in (RUN_POLICY_NAME, RUN_STATE_NAME) else stem.name
 
 
 def checkpoint_name(path: str | os.PathLike) -> str:

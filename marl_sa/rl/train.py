@@ -41,6 +41,7 @@ from marl_sa.core.reward import DEFAULT_REWARD_CONFIG
 from marl_sa.envs.types import Batch, EnvConfig, WorkerError
 from marl_sa.rl import checkpoint
 from marl_sa.rl.policy import DEVICES, KINDS, PolicyConfig, act_on_logits, compile_encoder, make_policy, resolve_device
+from marl_sa.rl.policy_file import RUN_POLICY_NAME, RUN_STATE_NAME
 from marl_sa.rl.ppo import PPOConfig, RolloutBatch, ValueNormalizer, gae, make_optimizer, ppo_update
 
 BACKENDS = ("bluesky", "fast")
@@ -371,7 +372,7 @@ def _explicit(parser: argparse.ArgumentParser, argv) -> set[str]:
 def _resumed(args: Args, explicit: set[str], parser: argparse.ArgumentParser) -> Args:
     """--resume continues the run as it was started: the run-defining arguments not given come from its
     checkpoint; one given with another value than the run's is refused (`_check_resumed_args`)."""
-    ckpt = Path(args.out) / "checkpoint_last"
+    ckpt = Path(args.out) / RUN_STATE_NAME
     if not ckpt.with_suffix(".safetensors").exists():
         return args  # train() says there is nothing to resume
     try:
@@ -578,7 +579,7 @@ def train(args: Args) -> Path:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise SystemExit(f"--out {out} is a file: give a directory for the run")
-    ckpt = out / "checkpoint_last"
+    ckpt = out / RUN_STATE_NAME
     metrics_path = out / "metrics.csv"
     if not args.resume and (ckpt.with_suffix(".safetensors").exists() or _has_rows(metrics_path)):
         # A fresh start writes over config.json and metrics.csv: never over a run by a forgotten --resume (a
@@ -633,7 +634,7 @@ def train(args: Args) -> Path:
         # What writes killed before this run left behind is no one's now (the checkpoint's own pair header is
         # save_training_state's to clear).
         checkpoint.discard_interrupted_writes(ckpt.with_suffix(".safetensors"), metrics_path, out / "config.json",
-                                              *checkpoint.checkpoint_paths(out / "policy"))
+                                              *checkpoint.checkpoint_paths(out / RUN_POLICY_NAME))
         run_config = dict(args.to_dict(), policy_config=pcfg.to_dict())
         checkpoint.atomic_write(out / "config.json", json.dumps(run_config, indent=2).encode())
         if args.resume and log is None and metrics_path.exists():  # a checkpoint of an older marl-sa, without its log
@@ -725,12 +726,12 @@ def train(args: Args) -> Path:
         vec.close()
         writer.close()
     if 0 < done < args.updates:  # stopped early: the weights in memory may be half an update on
-        checkpoint.export_policy(ckpt, out / "policy")
+        checkpoint.export_policy(ckpt, out / RUN_POLICY_NAME)
     elif done >= args.updates:
         final = {"update": done, "args": args.to_dict()}
         if vnorm is not None:
             final["value_norm"] = vnorm.to_dict()
-        checkpoint.save_policy(out / "policy", model, pcfg, final)
+        checkpoint.save_policy(out / RUN_POLICY_NAME, model, pcfg, final)
     if failure is not None:
         summary, _, worker_traceback = str(failure).partition("\n")
         if worker_traceback:
