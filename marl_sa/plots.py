@@ -38,7 +38,6 @@ from marl_sa.core import airspace, geo  # noqa: E402
 from marl_sa.core.metrics import separation_masks  # noqa: E402
 from marl_sa.core.reward import DEFAULT_REWARD_CONFIG  # noqa: E402
 from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M  # noqa: E402
-from marl_sa.rl.policy_file import run_name  # noqa: E402
 from marl_sa.usage import EXIT_USAGE, OneLineParser, UsageError  # noqa: E402
 
 EXIT_OK = 0  # and EXIT_USAGE (2), marl_sa.usage's
@@ -429,6 +428,8 @@ def configuration(run_dir: Path) -> tuple[str, str]:
                 if value != _ppo_defaults().get(name, value):
                     key, label = f"{key}+{name}={value}", f"{label}, {name} {value}"
             if cfg.get("init_from"):  # labelled by the run (or file) it started from, not by a local path
+                from marl_sa.rl.policy_file import run_name  # the rl layer's rule, lazily as for the defaults
+
                 key, label = f"{key}<{cfg['init_from']}", f"{label}, from {run_name(str(cfg['init_from']))}"
             shape = (cfg.get("envs"), cfg.get("horizon"))
             if None not in shape and shape != PAPER_ROLLOUT:  # the same env-seconds cut another way still differ

@@ -32,6 +32,7 @@ LAZY_EXCEPTIONS = {
     ("marl_sa.envs.env", "marl_sa.plots"),  # SeparationEnv.render draws with the episode pictures
     ("marl_sa.plots", "marl_sa.rl.policy"),  # the picture of a training run's configuration
     ("marl_sa.plots", "marl_sa.rl.ppo"),
+    ("marl_sa.plots", "marl_sa.rl.policy_file"),  # its "from RUN" label names a run as the rl layer does
 }
 THIRD_PARTY = {"core": {"numpy"}}  # beyond the standard library
 
