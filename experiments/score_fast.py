@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,11 +29,6 @@ from marl_sa.rl.checkpoint import CheckpointError, load_policy
 from marl_sa.rl.policy import policy_actions
 
 SUMMARY = ("speed_adherence", "nmacs", "los_time_s", "eta_share", "hover_share")
-
-
-def policy_path(spec: str) -> Path:
-    path = Path(spec)
-    return path / "policy" if path.is_dir() else path.with_suffix("")
 
 
 def fly(model, plans: list, n_envs: int, generator: torch.Generator | None, case: str = "training") -> list[dict]:
@@ -73,7 +67,7 @@ def main(argv=None) -> int:
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for spec in args.policies:
         try:
-            model, _, _ = load_policy(policy_path(spec))
+            model, _, _ = load_policy(spec)
         except CheckpointError as err:
             print(f"error: {spec}: {err}", file=sys.stderr)
             return 1
