@@ -1,6 +1,6 @@
 """Why a greedy policy hovers: standoffs of two aircraft, where each is the nearest aircraft ahead of the other.
 
-    python experiments/probe_standoffs.py POLICY [--episodes 20] [--case training] [--branch]
+    python experiments/probe_standoffs.py POLICY [--episodes 20] [--case training] [--rule ahead|closure] [--branch]
     python experiments/probe_standoffs.py POLICY --by-angle [--episodes 100]
     python experiments/probe_standoffs.py POLICY --non-adherence --case a
 
@@ -10,7 +10,10 @@ advisories.
 Default: every aircraft-second below 5 kt CAS (metrics.HOVER_CAS_MPS) is followed along "the nearest
 aircraft within 7 NM and within 60 deg of its heading" to the end of its queue: a queue ends at a flying
 aircraft, at a hovering one with nothing ahead, or in a cycle. A cycle of two is a standoff: neither can
-move without closing on the other. For each standoff that has lasted 30 s it prints where the pair stands
+move without closing on the other. The 60-deg cone misses a blocker nearly abeam, as at a 90-deg crossing
+where one of the pair is close to the crossing point; --rule closure follows instead "the aircraft it would
+first come within 5 NM of (the protection zone) if it flew on along its heading, the others standing still,
+within 7 NM of track". For each standoff that has lasted 30 s it prints where the pair stands
 (along-track distance to the crossing, the sector centre, and the routes' heading difference). --branch also
 flies each standoff on twice from a copy of the simulation, each time with one of the pair forced to +5 kt
 until it reaches its desired CAS (at most 120 s), and prints the discounted return (gamma 0.99, 900 s) of
@@ -36,7 +39,7 @@ import torch
 from marl_sa.core import airspace
 from marl_sa.core.metrics import HOVER_CAS_MPS, adherent
 from marl_sa.core.obs_spec import Intruder, Ownship
-from marl_sa.core.units import KT_TO_MPS, NM_TO_M
+from marl_sa.core.units import KT_TO_MPS, NM_TO_M, R_PZ_M
 from marl_sa.envs.fastsim import FastVectorEnv
 from marl_sa.envs.types import EnvConfig
 from marl_sa.rl.checkpoint import load_policy
@@ -64,6 +67,24 @@ def nearest_ahead(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d_ahead.min(1, initial=np.inf)), d_ahead.argmin(1), -1)
 
 
+def first_closure(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
+    """For each aircraft, the row of the aircraft whose protection zone it would enter first if it flew on along
+    its heading while the others stood still (within AHEAD_NM of track, closing only), -1 if none."""
+    hdg = np.radians(hdg_deg)
+    fwd = np.stack([np.sin(hdg), np.cos(hdg)], 1)
+    rel = pos_m[None] - pos_m[:, None]
+    along = (rel * fwd[:, None]).sum(-1)
+    cross2 = (rel * rel).sum(-1) - along**2
+    entry = along - np.sqrt(np.maximum(R_PZ_M**2 - cross2, 0.0))  # < 0: inside the zone already
+    hit = (along > 0) & (cross2 < R_PZ_M**2) & (entry < AHEAD_NM * NM_TO_M)
+    np.fill_diagonal(hit, False)
+    s = np.where(hit, entry, np.inf)
+    return np.where(hit.any(1), s.argmin(1), -1)
+
+
+RULES = {"ahead": nearest_ahead, "closure": first_closure}
+
+
 def rows_state(env: FastVectorEnv):
     """East/north position (m) and compass heading (deg) of every batch row."""
     return env._pos[env._rows], env._hdg.reshape(-1)[env._rows]
@@ -74,7 +95,9 @@ def heading_difference_deg(plan: airspace.EpisodePlan) -> float:
     return float(np.degrees(np.arccos(np.clip(u[0] @ u[1], -1.0, 1.0))))
 
 
-def hovering(model, case: str, n_episodes: int, branch: bool) -> None:
+def hovering(model, case: str, n_episodes: int, branch: bool, rule: str = "ahead") -> None:
+    follow = RULES[rule]
+    nothing = "ahead" if rule == "ahead" else "to close on"
     chains: collections.Counter = collections.Counter()
     by_episode: collections.Counter = collections.Counter()
     n_s = hover_s = 0
@@ -93,7 +116,7 @@ def hovering(model, case: str, n_episodes: int, branch: bool) -> None:
             hover_s += int(hover.sum())
             if hover.any():
                 pos, hdg = rows_state(env)
-                nxt = nearest_ahead(pos, hdg)
+                nxt = follow(pos, hdg)
                 for a in np.flatnonzero(hover):
                     seen, x = [], a
                     while x >= 0 and x not in seen and hover[x]:
@@ -101,7 +124,7 @@ def hovering(model, case: str, n_episodes: int, branch: bool) -> None:
                         x = nxt[x]
                     kind = ("standoff (a cycle of 2)" if x in seen and len(seen) - seen.index(x) == 2 else
                             f"a cycle of {len(seen) - seen.index(x)}" if x in seen else
-                            "queue behind a hovering aircraft with nothing ahead" if x < 0 else
+                            f"queue behind a hovering aircraft with nothing {nothing}" if x < 0 else
                             "queue behind a flying aircraft")
                     chains[kind] += 1
                     if x in seen:
@@ -116,7 +139,8 @@ def hovering(model, case: str, n_episodes: int, branch: bool) -> None:
             if out.episodes:
                 break
         env.close()
-    print(f"\n{case}, episodes 0..{n_episodes - 1}: aircraft-seconds {n_s}, hovering {hover_s} ({hover_s / n_s:.3f})")
+    print(f"\n{case}, episodes 0..{n_episodes - 1}, rule {rule}: aircraft-seconds {n_s}, "
+          f"hovering {hover_s} ({hover_s / n_s:.3f})")
     for kind, v in chains.most_common():
         print(f"  {kind}: {v / hover_s:.3f} of hovering seconds")
     print(f"  hovering seconds in cycles, by episode: {dict(by_episode)}")
@@ -235,6 +259,9 @@ def main(argv=None) -> int:
     p.add_argument("policy", help="a checkpoint folder's policy (with or without .safetensors)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--case", default="training", choices=("training", "a", "b", "c"))
+    p.add_argument("--rule", default="ahead", choices=sorted(RULES),
+                   help="which aircraft a hovering one waits for: the nearest in a 60-deg cone ahead (ahead) or the "
+                        "first whose protection zone it would enter flying on (closure)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--branch", action="store_true",
                       help="also fly each standoff on with one of the pair forced on")
@@ -252,7 +279,7 @@ def main(argv=None) -> int:
     elif args.non_adherence:
         non_adherence(model, args.case, args.episodes)
     else:
-        hovering(model, args.case, args.episodes, args.branch)
+        hovering(model, args.case, args.episodes, args.branch, args.rule)
     return 0
 
 

@@ -1,0 +1,40 @@
+"""The standoff probe's rules for whom a hovering aircraft waits on (experiments/probe_standoffs.py)."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from marl_sa.core.units import NM_TO_M
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_probe():
+    spec = importlib.util.spec_from_file_location("probe_standoffs", REPO / "experiments" / "probe_standoffs.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    return probe
+
+
+def test_closure_finds_a_90_degree_standoff_that_the_cone_ahead_misses():
+    probe = load_probe()
+    # A 1 NM before a 90-deg crossing eastbound, B 4.95 NM before it northbound (5.05 NM apart): flying on,
+    # each would enter the other's protection zone. C trails A by 6 NM; D is 8 NM past the crossing.
+    pos_nm = np.array([[-1.0, 0.0], [0.0, -4.95], [-7.0, 0.0], [7.0, 0.0]])
+    hdg_deg = np.array([90.0, 0.0, 90.0, 90.0])
+    pos_m = pos_nm * NM_TO_M
+    # Within 60 deg, A sees nothing ahead (B is 79 deg off its nose), so the pair reads as a queue.
+    assert probe.nearest_ahead(pos_m, hdg_deg).tolist() == [-1, 0, 0, -1]
+    # By closure it is a cycle of two, with C waiting on A and D on nobody.
+    assert probe.first_closure(pos_m, hdg_deg).tolist() == [1, 0, 0, -1]
+
+
+def test_closure_looks_only_7_nm_along_track_and_only_at_aircraft_it_closes_on():
+    probe = load_probe()
+    far = np.array([[0.0, 0.0], [0.0, 12.5]]) * NM_TO_M  # B's zone begins 7.5 NM up A's track
+    assert probe.first_closure(far, np.array([0.0, 0.0])).tolist() == [-1, -1]
+    near = np.array([[0.0, 0.0], [0.0, 11.5]]) * NM_TO_M  # 6.5 NM
+    assert probe.first_closure(near, np.array([0.0, 0.0])).tolist() == [1, -1]  # B flies away from A
+    abeam = np.array([[0.0, 0.0], [5.5, 0.0]]) * NM_TO_M  # parallel tracks 5.5 NM apart never close to 5 NM
+    assert probe.first_closure(abeam, np.array([0.0, 0.0])).tolist() == [-1, -1]
