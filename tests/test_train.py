@@ -516,21 +516,24 @@ def test_every_shipped_config_is_a_valid_config_file():
 
 def test_every_run_config_of_reproduce_trains_the_recipe():
     """The per-run configs (architecture x seed, and the signed variants) differ from the recipe only in
-    policy, layers, seed and the one documented departure: `experiments/reproduce.py` trains the recipe."""
+    policy, layers, seed and the one documented departure (with, in weights/, the A/B's reward weights):
+    `experiments/reproduce.py` trains the recipe."""
     from marl_sa.rl.train import parse_args
 
     configs = REPO / "experiments" / "configs"
     recipe = parse_args(["--config", str(configs / "recipe.json")])
     runs = sorted(configs.rglob("*-s[0-9].json"))
-    assert len(runs) == 15
+    assert len(runs) == 17
     for path in runs:
         args = parse_args(["--config", str(path)])
         assert args.ppo == recipe.ppo, path
         assert (args.updates, args.envs, args.horizon, args.backend) == (200, 8, 4096, "fast"), path
         assert args.seed == int(path.stem[-1]), path
-        assert args.signed_speed_deviation == (path.parent.name == "variants"), path
+        assert args.signed_speed_deviation == (path.parent.name in ("variants", "weights")), path
+        # weights/: issue 17's next A/B on top of the departure, the staged lineage's alpha_v 2 / alpha_conflict 0.25
+        weights = (2.0, 0.25) if path.parent.name == "weights" else (recipe.alpha_v, recipe.alpha_conflict)
         assert (args.alpha_v, args.alpha_conflict, args.alpha_los, args.lookahead_s) == (
-            recipe.alpha_v, recipe.alpha_conflict, recipe.alpha_los, recipe.lookahead_s), path
+            *weights, recipe.alpha_los, recipe.lookahead_s), path
 
 
 def test_reproduce_pools_the_seeds_of_a_configuration_into_one_column():
