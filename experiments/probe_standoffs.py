@@ -55,14 +55,20 @@ def greedy(model, batch) -> np.ndarray:
         return model(own, intr, mask)[0].argmax(-1).numpy()
 
 
-def nearest_ahead(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
-    """For each aircraft (rows of one episode), the row of the nearest aircraft ahead of it, -1 if none."""
+def along_track(pos_m: np.ndarray, hdg_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row i, column j: the offset of aircraft j from aircraft i (m, east/north) and its along-track part (m)."""
     hdg = np.radians(hdg_deg)
     fwd = np.stack([np.sin(hdg), np.cos(hdg)], 1)
     rel = pos_m[None] - pos_m[:, None]
+    return rel, (rel * fwd[:, None]).sum(-1)
+
+
+def nearest_ahead(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
+    """For each aircraft (rows of one episode), the row of the nearest aircraft ahead of it, -1 if none."""
+    rel, along = along_track(pos_m, hdg_deg)
     d = np.hypot(rel[..., 0], rel[..., 1])
     np.fill_diagonal(d, np.inf)
-    cos = (rel * fwd[:, None]).sum(-1) / np.maximum(d, 1e-9)
+    cos = along / np.maximum(d, 1e-9)
     d_ahead = np.where((d < AHEAD_NM * NM_TO_M) & (cos > AHEAD_COS), d, np.inf)
     return np.where(np.isfinite(d_ahead.min(1, initial=np.inf)), d_ahead.argmin(1), -1)
 
@@ -70,10 +76,7 @@ def nearest_ahead(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
 def first_closure(pos_m: np.ndarray, hdg_deg: np.ndarray) -> np.ndarray:
     """For each aircraft, the row of the aircraft whose protection zone it would enter first if it flew on along
     its heading while the others stood still (within AHEAD_NM of track, closing only), -1 if none."""
-    hdg = np.radians(hdg_deg)
-    fwd = np.stack([np.sin(hdg), np.cos(hdg)], 1)
-    rel = pos_m[None] - pos_m[:, None]
-    along = (rel * fwd[:, None]).sum(-1)
+    rel, along = along_track(pos_m, hdg_deg)
     cross2 = (rel * rel).sum(-1) - along**2
     entry = along - np.sqrt(np.maximum(R_PZ_M**2 - cross2, 0.0))  # < 0: inside the zone already
     hit = (along > 0) & (cross2 < R_PZ_M**2) & (entry < AHEAD_NM * NM_TO_M)
