@@ -3,6 +3,7 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+RAY_STAMP := $(VENV)/.installed-ray
 
 .PHONY: demo test test-core test-slow lint bench clean
 
@@ -14,8 +15,13 @@ $(STAMP): pyproject.toml
 	# GPU users: install the torch wheel for their CUDA first (see README), then run make.
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q "torch==2.13.0+cpu" \
 		|| $(BIN)/python -m pip install -q torch --index-url https://download.pytorch.org/whl/cpu
-	$(BIN)/python -m pip install -q -e '.[dev,ray]'
+	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
+
+# Ray (the optional extra) only for the slow suite: tests/test_ray.py is marked slow as a whole.
+$(RAY_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[dev,ray]'
+	touch $(RAY_STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m marl_sa.demo
@@ -29,7 +35,7 @@ test: $(STAMP)
 test-core: $(STAMP)
 	PYTHONPATH=$(CURDIR)/tests/without_bluesky $(BIN)/python -m pytest -q -m 'nobluesky and not slow'
 
-test-slow: $(STAMP)
+test-slow: $(RAY_STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 lint: $(STAMP)

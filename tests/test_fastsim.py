@@ -538,8 +538,10 @@ def run_random(env: FastVectorEnv, n_steps: int, p_decrease: float = 1 / 3, plan
 @pytest.mark.parametrize("name, config, n_steps, p_decrease", [
     ("default", EnvConfig(), 1500, 1 / 3),
     ("time limit", EnvConfig(max_episode_s=300.0), 1200, 1 / 3),
-    ("deadline", EnvConfig(rules=EpisodeRules(eta_buffer_s=-900.0)), 1500, 0.45),
-    ("stop in LoS", EnvConfig(rules=EpisodeRules(remove_stopped_in_los=True)), 1500, 0.45),
+    # The deadline and stop-in-LoS rules also fire in test_batched_routes_are_the_shared_controller.
+    pytest.param("deadline", EnvConfig(rules=EpisodeRules(eta_buffer_s=-900.0)), 1500, 0.45, marks=pytest.mark.slow),
+    pytest.param("stop in LoS", EnvConfig(rules=EpisodeRules(remove_stopped_in_los=True)), 1500, 0.45,
+                 marks=pytest.mark.slow),
 ])
 def test_batched_tick_is_the_shared_controller(name, config, n_steps, p_decrease):
     fast = run_random(FastVectorEnv(3, 7, config), n_steps, p_decrease)

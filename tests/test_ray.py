@@ -36,6 +36,9 @@ ray = pytest.importorskip("ray")
 R = pytest.importorskip("marl_sa.evaluation.ray")
 V = pytest.importorskip("marl_sa.envs.ray")
 
+# Ray is the optional extra `marl-sa[ray]`: the whole module is in `make test-slow`, which installs it.
+pytestmark = pytest.mark.slow
+
 MAX_EPISODE_S = 150.0  # short episodes: every environment truncates and resets within the steps compared
 NO_COMPARE = ("wall_s",)  # wall time is the one column two runs of the same episode differ in
 
@@ -134,7 +137,6 @@ def test_the_library_imports_no_ray():
 # ------------------------------------------------------------------------------------------- evaluation
 
 
-@pytest.mark.slow
 def test_bluesky_rows_on_ray_equal_the_pools_and_resume_the_same_way(local_ray, tmp_path, bluesky_workdir,
                                                                      monkeypatch):
     scen = tmp_path / "scn"
@@ -196,7 +198,6 @@ def test_a_fast_task_past_its_time_is_failed_rows_not_a_hang(local_ray, tmp_path
         "failed: its task ran past 0.01 s of wall time"] * 2
 
 
-@pytest.mark.slow
 def test_a_crashing_or_hanging_episode_is_a_failed_row_and_the_rest_go_on(local_ray, tmp_path, monkeypatch):
     args = crash_and_hang_batch(tmp_path, monkeypatch)
     monkeypatch.setattr(E, "run_batch", R.run_batch)
@@ -242,7 +243,6 @@ def test_train_with_the_ray_flag_gives_the_metrics_and_weights_of_a_run_without(
     capsys.readouterr()
 
 
-@pytest.mark.slow
 def test_bluesky_rollouts_on_ray_equal_the_vector_envs(local_ray, bluesky_workdir):
     from marl_sa.envs.vector import VectorEnv
 
@@ -276,7 +276,6 @@ def test_a_killed_actor_is_a_worker_error_within_10_s(local_ray):
 # ------------------------------------------------------------------------------------------------ Ray
 
 
-@pytest.mark.slow
 def test_rllib_ppo_runs_a_few_iterations_on_the_separation_env(local_ray, bluesky_workdir):
     address = ray.get_runtime_context().gcs_address
     out = subprocess.run([sys.executable, "experiments/rllib_ppo.py", "--address", address, "--iterations", "2",
@@ -289,7 +288,6 @@ def test_rllib_ppo_runs_a_few_iterations_on_the_separation_env(local_ray, bluesk
     assert iterations[-1]["agents_seen"] >= 3
 
 
-@pytest.mark.slow
 def test_the_rllib_adapter_ends_an_episode_whose_last_second_removes_and_truncates(tmp_path, bluesky_workdir):
     from .conftest import run_script
 
@@ -314,7 +312,6 @@ def test_shutdown_leaves_no_process(local_ray):
     assert not ray_processes()
 
 
-@pytest.mark.slow
 def test_connected_without_an_address_starts_a_local_ray_of_every_core_and_stops_it(local_ray):
     ray.shutdown()
 

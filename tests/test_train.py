@@ -148,6 +148,7 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
         assert torch.equal(v, weights["model." + k]), k
 
 
+@pytest.mark.slow
 def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     from marl_sa.rl.checkpoint import load_policy, save_policy
     from marl_sa.rl.policy import PolicyConfig, make_policy
@@ -172,6 +173,7 @@ def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     assert res.returncode != 0 and "--init-from" in res.stderr
 
 
+@pytest.mark.slow
 def test_a_value_normalised_policy_carries_its_statistics_into_a_continuation(tmp_path):
     # The value head predicts (V - mean) / std: a continuation that restarted the statistics would read it
     # in the wrong units for its first updates.
