@@ -1,9 +1,13 @@
-"""The standoff probe's rules for whom a hovering aircraft waits on (experiments/probe_standoffs.py)."""
+"""The probes' pure parts: the standoff probe's rules for whom a hovering aircraft waits on
+(experiments/probe_standoffs.py), and the spawn-gap probe's gap and table (experiments/probe_spawn_gaps.py)."""
 
 import importlib.util
+import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 
 from marl_sa.core.units import NM_TO_M
 
@@ -38,3 +42,27 @@ def test_closure_looks_only_7_nm_along_track_and_only_at_aircraft_it_closes_on()
     assert probe.first_closure(near, np.array([0.0, 0.0])).tolist() == [1, -1]  # B flies away from A
     abeam = np.array([[0.0, 0.0], [5.5, 0.0]]) * NM_TO_M  # parallel tracks 5.5 NM apart never close to 5 NM
     assert probe.first_closure(abeam, np.array([0.0, 0.0])).tolist() == [-1, -1]
+
+
+def load_spawn_gaps():
+    spec = importlib.util.spec_from_file_location("probe_spawn_gaps", REPO / "experiments" / "probe_spawn_gaps.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    return probe
+
+
+def test_the_spawn_gap_is_between_two_routes_first_aircraft_only():
+    probe = load_spawn_gaps()
+    flights = [SimpleNamespace(route_index=r, spawn_time_s=t) for r, t in [(0, 10.0), (0, 11.0), (1, 12.5), (2, 50.0)]]
+    # Route 0's second aircraft, 1.5 s before route 1's first, does not count: only the first spawns do.
+    assert probe.first_spawn_gap_s(SimpleNamespace(flights=flights)) == 2.5
+    assert probe.first_spawn_gap_s(SimpleNamespace(flights=flights[:2])) == math.inf
+
+
+def test_the_gap_table_counts_episodes_with_an_nmac_per_bin():
+    probe = load_spawn_gaps()
+    rows = pd.DataFrame({"gap_s": [0.5, 0.7, 4.0, math.inf], "nmacs": [1, 0, 0, 2]})
+    table = probe.gap_table(rows)
+    assert table["episodes"].tolist() == [2, 0, 0, 1, 0, 0, 1]
+    assert table["with_nmac"].tolist() == [1, 0, 0, 0, 0, 0, 1]
+    assert table["share"].iloc[0] == 0.5 and math.isnan(table["share"].iloc[1])
