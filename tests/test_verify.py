@@ -115,7 +115,7 @@ def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpo
 
 VERIFIED_FOLDERS = ("open_choices/heldout-greedy", "open_choices/heldout-sampled", "open_choices/heldout-paper-scale",
                     "open_choices/round3-signed", "open_choices/round4", "open_choices/late", "recipe/sampled-200",
-                    "shipped", "mvp")
+                    "signed/greedy-200", "signed/sampled-200", "shipped", "mvp")
 
 
 def _committed_files() -> set[str]:
