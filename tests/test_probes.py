@@ -14,11 +14,16 @@ from marl_sa.core.units import NM_TO_M
 REPO = Path(__file__).resolve().parents[1]
 
 
+def load_script(name: str):
+    """experiments/NAME.py as a module (experiments/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def load_probe():
-    spec = importlib.util.spec_from_file_location("probe_standoffs", REPO / "experiments" / "probe_standoffs.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
-    return probe
+    return load_script("probe_standoffs")
 
 
 def test_closure_finds_a_90_degree_standoff_that_the_cone_ahead_misses():
@@ -45,10 +50,7 @@ def test_closure_looks_only_7_nm_along_track_and_only_at_aircraft_it_closes_on()
 
 
 def load_spawn_gaps():
-    spec = importlib.util.spec_from_file_location("probe_spawn_gaps", REPO / "experiments" / "probe_spawn_gaps.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
-    return probe
+    return load_script("probe_spawn_gaps")
 
 
 def test_the_spawn_gap_is_between_two_routes_first_aircraft_only():
