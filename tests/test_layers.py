@@ -124,3 +124,13 @@ def test_entry_point_shims_carry_no_code(shim):
     tree = ast.parse(MODULES[f"marl_sa.{shim}"].read_text())
     body = [n for n in tree.body if not (isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant))]
     assert len(body) == 2 and isinstance(body[0], ast.ImportFrom) and isinstance(body[1], ast.If), shim
+
+
+def test_the_library_imports_no_ray():
+    """Ray is an optional extra: the modules that use it import it only when asked to run on it. In the fast
+    suite's venv, which has no Ray, this also checks that they import at all."""
+    from .conftest import REPO, run_script
+
+    modules = ["marl_sa.evaluation.cli", "marl_sa.rl.train", "marl_sa.evaluation.ray", "marl_sa.envs.ray"]
+    result = run_script("loaded_modules", cwd=REPO, args={"modules": modules, "watch": ["ray"]}, timeout_s=120)
+    assert result["main"]["loaded"] == []

@@ -128,12 +128,6 @@ def quiet_evaluate(args) -> tuple[int, str]:
     return code, console.getvalue()
 
 
-def test_the_library_imports_no_ray():
-    modules = ["marl_sa.evaluation.cli", "marl_sa.rl.train", "marl_sa.evaluation.ray", "marl_sa.envs.ray"]
-    result = run_script("loaded_modules", cwd=REPO, args={"modules": modules, "watch": ["ray"]}, timeout_s=120)
-    assert result["main"]["loaded"] == []
-
-
 # ------------------------------------------------------------------------------------------- evaluation
 
 
@@ -289,8 +283,6 @@ def test_rllib_ppo_runs_a_few_iterations_on_the_separation_env(local_ray, bluesk
 
 
 def test_the_rllib_adapter_ends_an_episode_whose_last_second_removes_and_truncates(tmp_path, bluesky_workdir):
-    from .conftest import run_script
-
     # Seed 0 of the training sector, every aircraft holding: at 1,879 s two aircraft are removed, three fly on.
     got = run_script("rllib_time_limit", cwd=tmp_path, timeout_s=600,
                      args=dict(limit_s=1879.0, workdir=str(bluesky_workdir), experiments=str(REPO / "experiments")))

@@ -148,7 +148,6 @@ def test_sigterm_stops_after_the_last_completed_update_and_writes_its_policy(tmp
         assert torch.equal(v, weights["model." + k]), k
 
 
-@pytest.mark.slow
 def test_init_from_copies_a_policy_into_a_signed_deviation_run(tmp_path):
     from marl_sa.rl.checkpoint import load_policy, save_policy
     from marl_sa.rl.policy import PolicyConfig, make_policy
