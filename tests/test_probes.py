@@ -22,12 +22,8 @@ def load_script(name: str):
     return module
 
 
-def load_probe():
-    return load_script("probe_standoffs")
-
-
 def test_closure_finds_a_90_degree_standoff_that_the_cone_ahead_misses():
-    probe = load_probe()
+    probe = load_script("probe_standoffs")
     # A 1 NM before a 90-deg crossing eastbound, B 4.95 NM before it northbound (5.05 NM apart): flying on,
     # each would enter the other's protection zone. C trails A by 6 NM; D is 8 NM past the crossing.
     pos_nm = np.array([[-1.0, 0.0], [0.0, -4.95], [-7.0, 0.0], [7.0, 0.0]])
@@ -40,7 +36,7 @@ def test_closure_finds_a_90_degree_standoff_that_the_cone_ahead_misses():
 
 
 def test_closure_looks_only_7_nm_along_track_and_only_at_aircraft_it_closes_on():
-    probe = load_probe()
+    probe = load_script("probe_standoffs")
     far = np.array([[0.0, 0.0], [0.0, 12.5]]) * NM_TO_M  # B's zone begins 7.5 NM up A's track
     assert probe.first_closure(far, np.array([0.0, 0.0])).tolist() == [-1, -1]
     near = np.array([[0.0, 0.0], [0.0, 11.5]]) * NM_TO_M  # 6.5 NM
@@ -49,12 +45,8 @@ def test_closure_looks_only_7_nm_along_track_and_only_at_aircraft_it_closes_on()
     assert probe.first_closure(abeam, np.array([0.0, 0.0])).tolist() == [-1, -1]
 
 
-def load_spawn_gaps():
-    return load_script("probe_spawn_gaps")
-
-
 def test_the_spawn_gap_is_between_two_routes_first_aircraft_only():
-    probe = load_spawn_gaps()
+    probe = load_script("probe_spawn_gaps")
     flights = [SimpleNamespace(route_index=r, spawn_time_s=t) for r, t in [(0, 10.0), (0, 11.0), (1, 12.5), (2, 50.0)]]
     # Route 0's second aircraft, 1.5 s before route 1's first, does not count: only the first spawns do.
     assert probe.first_spawn_gap_s(SimpleNamespace(flights=flights)) == 2.5
@@ -62,7 +54,7 @@ def test_the_spawn_gap_is_between_two_routes_first_aircraft_only():
 
 
 def test_the_gap_table_counts_episodes_with_an_nmac_per_bin():
-    probe = load_spawn_gaps()
+    probe = load_script("probe_spawn_gaps")
     rows = pd.DataFrame({"gap_s": [0.5, 0.7, 4.0, math.inf], "nmacs": [1, 0, 0, 2]})
     table = probe.gap_table(rows)
     assert table["episodes"].tolist() == [2, 0, 0, 1, 0, 0, 1]
