@@ -104,11 +104,16 @@ def test_rows_name_the_files_relative_to_the_working_directory(results):
     assert RESULTS.recorded_path("/") == "/"
 
 
+README_TABLE_FOLDERS = ("recipe", "signed")
+
+
 @pytest.mark.slow
-def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpoints(capsys):
-    # Two rows of each column of the README's table (none, and each weight seed of the recipe), flown again
-    # from the generator's files with the committed checkpoints: every metric as committed.
-    code = verify.main([str(REPO / "experiments" / "results" / "recipe"), "--rows", "2"])
+@pytest.mark.parametrize("folder", README_TABLE_FOLDERS)
+def test_the_committed_results_table_comes_out_of_the_committed_code_and_checkpoints(folder, capsys):
+    # Two rows of each column of the README's table (none and each weight seed of the recipe; each weight
+    # seed of the departure), flown again from the generator's files with the committed checkpoints: every
+    # metric as committed.
+    code = verify.main([str(REPO / "experiments" / "results" / folder), "--rows", "2"])
     out = capsys.readouterr().out
     assert code == verify.EXIT_OK, out
 
@@ -147,7 +152,7 @@ def test_every_committed_results_row_names_a_baseline_or_a_committed_policy_file
 def test_every_committed_results_table_is_verified_by_a_slow_test():
     results = REPO / "experiments" / "results"
     folders = {str(t.parent.relative_to(results)) for t in _committed_tables(_committed_files())}
-    assert folders == set(VERIFIED_FOLDERS) | {"recipe"}
+    assert folders == set(VERIFIED_FOLDERS) | set(README_TABLE_FOLDERS)
 
 
 @pytest.mark.slow
