@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from marl_sa.core.engine import EpisodeRules
@@ -334,8 +334,13 @@ def test_observe_within_equals_observe_on_pairs_in_range(scene, max_range_m, max
         np.testing.assert_array_equal(batch.intruders[i, count:], 0.0)
 
 
+_SUBNORMAL_GAP_SCENE = (np.array([[0.0, 0.0], [0.0, 4.7e-212], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]),
+                        np.zeros((5, 2)), np.zeros(5), np.zeros(5), np.zeros(5))
+
+
 @settings(max_examples=60, deadline=None)
 @given(scenes(), st.integers(0, 4))
+@example(_SUBNORMAL_GAP_SCENE, 1)
 def test_observe_within_keeps_the_nearest(scene, max_intruders):
     pos = scene[0]
     n = pos.shape[0]
@@ -349,4 +354,6 @@ def test_observe_within_keeps_the_nearest(scene, max_intruders):
         assert chosen.size == min(max_intruders, n - 1)
         assert np.all(np.diff(chosen) > 0)
         if chosen.size and dropped.size:
-            assert d_m[i, chosen].max() <= d_m[i, dropped].min()
+            # The screen ranks squared distances, which cannot order distances under about 1e-154 m
+            # (their squares underflow to 0); a nanometre is far below anything a position resolves.
+            assert d_m[i, chosen].max() <= d_m[i, dropped].min() + 1e-9
